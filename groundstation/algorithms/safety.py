@@ -1,0 +1,142 @@
+"""Separation filter: the last stage before setpoints leave the executive.
+
+The paper's pseudo-forces (eq. 16) act only inside thin shells (2 r~ .. 2 r-bar around drones,
+r~ .. r-bar around obstacles); a discrete-time step can cross a shell in one period, so the
+forces alone cannot keep drones apart. This filter adjusts each drone's *mean velocity over the
+next period* v-bar (for eq. 1: displacement = t v-bar, i.e. v-bar = v + (t/2) u) as little as it
+can so that, along the predicted paths, no two drones come within `d_drone` and no drone within
+`d_obstacle` of an obstacle's surface.
+
+Predicted path over one period t, with current velocity v:
+  double integrator: x(s) = x + (s - s^2/t) v + (s^2/t) v-bar      (u held constant)
+  velocity vehicle:  x(s) = x + s v-bar                            (ideal velocity tracking)
+Both are linear in v-bar, so each pairwise condition n . (x_a(s) - x_b(s)) >= d_min (n the unit
+vector between them now) is a half-plane in v-bar. Violated half-planes are enforced by
+iterated projection, splitting the correction between the two drones (all of it on the drone
+for an obstacle). Drones that are already closer than d_min are only required not to close in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+PathModel = Literal["double_integrator", "velocity"]
+
+# Each correction overshoots by this much (m/s), so iterated projection ends in a few passes
+# with every constraint met instead of creeping up on them.
+OVERSHOOT_MPS = 1e-3
+
+
+@dataclass
+class SafetyReport:
+    adjusted: np.ndarray  # (N,) bool, drone's v-bar was changed
+    unresolved_pairs: int  # constraints still violated after the last iteration
+
+
+def _coefficients(model: PathModel, horizon_s: float, substeps: int) -> tuple[np.ndarray, ...]:
+    s = np.arange(1, substeps + 1) / substeps * horizon_s
+    if model == "double_integrator":
+        return s * s / horizon_s, s - s * s / horizon_s  # multiplies v-bar, multiplies v
+    return s, np.zeros_like(s)
+
+
+def separation_filter(
+    pos: np.ndarray,
+    vel: np.ndarray,
+    v_bar: np.ndarray,
+    horizon_s: float,
+    d_drone: float,
+    obstacle_xy: np.ndarray,
+    obstacle_radius: np.ndarray,
+    d_obstacle: float,
+    *,
+    model: PathModel = "velocity",
+    substeps: int = 4,
+    iterations: int = 30,
+    active: np.ndarray | None = None,
+) -> tuple[np.ndarray, SafetyReport]:
+    """Return a filtered (N, 3) v-bar and what was changed. Horizontal plane only.
+
+    pos, vel, v_bar: (N, 3). `active` (N,) marks drones that take part (default all); inactive
+    drones are neither moved nor avoided (e.g. landed).
+    """
+    n = pos.shape[0]
+    out = v_bar.copy()
+    if n == 0:
+        return out, SafetyReport(np.zeros(0, dtype=bool), 0)
+    act = np.ones(n, dtype=bool) if active is None else active.copy()
+    act &= np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1)
+    a, b = _coefficients(model, horizon_s, substeps)  # (S,)
+    xy, v = pos[:, :2], vel[:, :2]
+    vb = out[:, :2]  # view: edits land in `out`
+
+    # Candidate pairs: those that could meet within the period at the speeds involved.
+    reach = horizon_s * (np.linalg.norm(v, axis=1) + np.linalg.norm(vb, axis=1)) + 1.0
+    ia, ib = np.triu_indices(n, 1)
+    keep = act[ia] & act[ib]
+    rel = xy[ia] - xy[ib]
+    dist = np.linalg.norm(rel, axis=1)
+    keep &= dist < d_drone + reach[ia] + reach[ib]
+    ia, ib, rel, dist = ia[keep], ib[keep], rel[keep], dist[keep]
+    normal = rel / np.maximum(dist, 1e-9)[:, None]
+    need_d = np.minimum(d_drone, dist)  # already too close: do not close in further
+
+    ko, kd = np.nonzero(act[:, None] & np.ones((1, len(obstacle_xy)), dtype=bool))
+    if len(obstacle_xy):
+        orel = xy[ko] - obstacle_xy[kd]
+        ocentre = np.linalg.norm(orel, axis=1)
+        osurf = ocentre - obstacle_radius[kd]
+        near = osurf < d_obstacle + reach[ko]
+        ko, kd, orel, ocentre, osurf = ko[near], kd[near], orel[near], ocentre[near], osurf[near]
+        onormal = orel / np.maximum(ocentre, 1e-9)[:, None]
+        oneed = np.minimum(d_obstacle, osurf)
+    adjusted = np.zeros(n, dtype=bool)
+
+    def pair_deficit() -> np.ndarray:
+        # Required n . (vb_a - vb_b) minus what it is, worst over the substeps.
+        dv = v[ia] - v[ib]
+        base = dist[:, None] + b[None, :] * np.einsum("pk,pk->p", normal, dv)[:, None]
+        required = np.max((need_d[:, None] - base) / a[None, :], axis=1)
+        return required - np.einsum("pk,pk->p", normal, vb[ia] - vb[ib])
+
+    def obstacle_deficit() -> np.ndarray:
+        base = osurf[:, None] + b[None, :] * np.einsum("pk,pk->p", onormal, v[ko])[:, None]
+        required = np.max((oneed[:, None] - base) / a[None, :], axis=1)
+        return required - np.einsum("pk,pk->p", onormal, vb[ko])
+
+    unresolved = 0
+    for _ in range(iterations):
+        moved = False
+        if len(ia):
+            deficit = pair_deficit()
+            bad = deficit > 0
+            if bad.any():
+                moved = True
+                # Jacobi step: each drone takes its share, damped by how many constraints it has.
+                share = 0.5 * (deficit[bad, None] + OVERSHOOT_MPS) * normal[bad]
+                load = np.bincount(ia[bad], minlength=n) + np.bincount(ib[bad], minlength=n)
+                corr = np.zeros((n, 2))
+                np.add.at(corr, ia[bad], share)
+                np.add.at(corr, ib[bad], -share)
+                vb += corr / np.maximum(load, 1)[:, None]
+                adjusted[ia[bad]] = True
+                adjusted[ib[bad]] = True
+        if len(obstacle_xy) and len(ko):
+            deficit = obstacle_deficit()
+            bad = deficit > 0
+            if bad.any():
+                moved = True
+                corr = np.zeros((n, 2))
+                np.add.at(corr, ko[bad], (deficit[bad, None] + OVERSHOOT_MPS) * onormal[bad])
+                vb += corr
+                adjusted[ko[bad]] = True
+        if not moved:
+            break
+    else:
+        unresolved = int((pair_deficit() > 0).sum()) if len(ia) else 0
+        if len(obstacle_xy) and len(ko):
+            unresolved += int((obstacle_deficit() > 0).sum())
+    return out, SafetyReport(adjusted, unresolved)

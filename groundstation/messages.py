@@ -1,0 +1,776 @@
+"""Every payload on the Zenoh bus, defined once.
+
+Wire format: JSON (UTF-8), one object per sample, encoded with msgspec. Every message carries
+``"type"`` (its tag, e.g. ``"telemetry"``) and a common header:
+
+- ``v``      schema version, must equal :data:`SCHEMA_VERSION`;
+- ``stamp``  send time in seconds since the Unix epoch (``time.time()`` of the sender). Wall clock,
+  not monotonic, so stamps can be compared across processes on one machine (latency);
+- ``seq``    per-publisher sequence number, starts at 0 and increments by one per sample;
+- ``src``    publisher name (an id, see below), e.g. ``"tello_driver"``.
+
+Frames and units (every field doc repeats the ones it uses):
+
+- world frame is ENU, metres: x east, y north, z up; velocities m/s; accelerations m/s²;
+- angles in degrees, yaw counter-clockwise positive about +z (world frame);
+- battery %, temperatures °C, durations s unless the name ends in ``_ms``.
+
+Ids (drones, targets, obstacles, mocap bodies, processes, request ids, operators) match
+:data:`ID_PATTERN` (1–64 of ``A-Z a-z 0-9 _ . -``): they end up inside key expressions.
+
+Building a message: construct it with its body fields only; the header defaults mean "not stamped
+yet" (``v=0``) and :class:`groundstation.bus.Publisher` (or :func:`stamped`) fills it in.
+:func:`encode` refuses an unstamped or invalid message (:class:`InvalidMessage`).
+
+Decoding: :func:`decode` never raises on bad data. It returns ``None`` and counts the rejection
+per (message type, reason) in a :class:`DecodeStats` you own (one per subscriber is typical), which
+also logs at most one line per (type, reason) per ``log_interval_s``. Reasons are the ``REJECT_*``
+constants. Checks, in order: payload size ≤ :data:`MAX_PAYLOAD_BYTES` (before parsing), JSON
+syntax, schema (types, required fields, the ``type`` tag, list/string sizes, id patterns, numeric
+ranges), then the header (version, stamp, seq) and finiteness of every float. msgspec already
+refuses ``NaN``/``Infinity`` literals (invalid JSON) and ``1e999`` (out of range); the explicit
+finiteness pass also guards messages built in-process (msgspec would *encode* NaN as ``null``).
+Unknown extra fields are ignored (forward compatible within one schema version).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import threading
+import time
+from collections.abc import Callable
+from typing import Annotated, Any, Final, Literal, TypeVar
+
+import msgspec
+
+from groundstation.errors import GroundStationError
+
+__all__ = [
+    "ANY_MESSAGE_TYPES",
+    "ID_PATTERN",
+    "LINK_STATES",
+    "MAX_ASSIGNED_DRONES",
+    "MAX_LIST",
+    "MAX_PAYLOAD_BYTES",
+    "MAX_RANGE_SAMPLES",
+    "MAX_TEXT",
+    "MAX_WARNINGS",
+    "MISSION_PHASES",
+    "REJECT_REASONS",
+    "SCHEMA_VERSION",
+    "CommandAck",
+    "DecodeStats",
+    "DroneCommand",
+    "DroneTelemetry",
+    "ExecutiveState",
+    "InvalidMessage",
+    "LinkCounters",
+    "Message",
+    "Obstacle",
+    "OperatorAck",
+    "OperatorCommand",
+    "Pose",
+    "Quaternion",
+    "RangeScan",
+    "TargetEstimate",
+    "TargetRange",
+    "Vec3",
+    "VelocitySetpoint",
+    "decode",
+    "decode_any",
+    "encode",
+    "is_valid_id",
+    "stamped",
+    "validate",
+]
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION: Final = 1
+"""Version of this schema; a payload with any other ``v`` is rejected."""
+
+MAX_PAYLOAD_BYTES: Final = 256 * 1024
+"""Payloads larger than this are rejected before parsing (bytes)."""
+
+MAX_RANGE_SAMPLES: Final = 64
+"""Most range samples per target per period (the paper's f)."""
+
+MAX_LIST: Final = 256
+"""Most entries in any list of drones, targets or obstacles."""
+
+MAX_ASSIGNED_DRONES: Final = 256
+"""Most drones in an assignment, summed over targets."""
+
+MAX_TEXT: Final = 128
+"""Longest free-text string (characters)."""
+
+MAX_WARNINGS: Final = 50
+"""Most warnings carried by one :class:`ExecutiveState`."""
+
+ID_PATTERN: Final = r"^[A-Za-z0-9_.-]{1,64}\Z"
+"""Pattern every id matches. ``\\Z`` (not ``$``) so a trailing newline is refused."""
+
+_ID_RE: Final = re.compile(ID_PATTERN)
+
+# Rejection reasons (the second half of a DecodeStats key).
+REJECT_OVERSIZE: Final = "oversize"  # payload larger than MAX_PAYLOAD_BYTES
+REJECT_MALFORMED: Final = "malformed"  # not JSON / not UTF-8 / not bytes
+REJECT_NONFINITE: Final = "nonfinite"  # NaN, Infinity or a number out of float range
+REJECT_WRONG_TYPE: Final = "wrong_type"  # the "type" tag names another message
+REJECT_BAD_ID: Final = "bad_id"  # an id does not match ID_PATTERN
+REJECT_TOO_LARGE: Final = "too_large"  # a list, dict or string over its size bound
+REJECT_RANGE: Final = "range"  # a number outside its documented range
+REJECT_SCHEMA: Final = "schema"  # anything else msgspec refuses: wrong type, missing field
+REJECT_VERSION: Final = "version"  # v != SCHEMA_VERSION (also: v missing)
+REJECT_HEADER: Final = "header"  # stamp not > 0, or seq < 0
+REJECT_CALLBACK: Final = "callback_error"  # used by bus: the consumer's callback raised
+REJECT_INTERNAL: Final = "internal"  # a bug in the decoder itself (should never happen)
+REJECT_REASONS: Final = (
+    REJECT_OVERSIZE,
+    REJECT_MALFORMED,
+    REJECT_NONFINITE,
+    REJECT_WRONG_TYPE,
+    REJECT_BAD_ID,
+    REJECT_TOO_LARGE,
+    REJECT_RANGE,
+    REJECT_SCHEMA,
+    REJECT_VERSION,
+    REJECT_HEADER,
+    REJECT_CALLBACK,
+    REJECT_INTERNAL,
+)
+
+
+class InvalidMessage(GroundStationError):
+    """A message built in this process cannot be sent (unstamped, NaN, bad id...).
+
+    ``reason`` is one of the ``REJECT_*`` constants.
+    """
+
+    def __init__(self, reason: str, message: str) -> None:
+        self.reason = reason
+        super().__init__(f"{reason}: {message}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Constrained scalar types
+# ---------------------------------------------------------------------------------------------
+
+Id = Annotated[str, msgspec.Meta(pattern=ID_PATTERN)]
+"""An id: 1–64 of ``A-Z a-z 0-9 _ . -``."""
+
+Text = Annotated[str, msgspec.Meta(max_length=MAX_TEXT)]
+"""Free text, at most MAX_TEXT characters."""
+
+NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
+"""A finite float ≥ 0."""
+
+Count = Annotated[int, msgspec.Meta(ge=0)]
+"""An integer ≥ 0."""
+
+DroneList = Annotated[list[Id], msgspec.Meta(max_length=MAX_LIST)]
+"""A list of drone ids."""
+
+LINK_STATES: Final = ("ok", "stale", "lost")
+LinkState = Literal["ok", "stale", "lost"]
+
+DRONE_ACTIONS: Final = ("connect", "takeoff", "land", "emergency", "hover")
+DroneAction = Literal["connect", "takeoff", "land", "emergency", "hover"]
+
+MISSION_PHASES: Final = (
+    "idle",
+    "connect",
+    "preflight",
+    "takeoff",
+    "assign",
+    "encircle",
+    "land",
+    "done",
+    "failsafe",
+)
+MissionPhase = Literal[
+    "idle", "connect", "preflight", "takeoff", "assign", "encircle", "land", "done", "failsafe"
+]
+
+OPERATOR_ACTIONS: Final = (
+    "connect",
+    "preflight",
+    "takeoff",
+    "start",
+    "land",
+    "land_all",
+    "emergency_stop",
+    "reset",
+)
+OperatorAction = Literal[
+    "connect", "preflight", "takeoff", "start", "land", "land_all", "emergency_stop", "reset"
+]
+
+
+# ---------------------------------------------------------------------------------------------
+# Building blocks (untagged, embedded in messages)
+# ---------------------------------------------------------------------------------------------
+
+
+class Vec3(msgspec.Struct, frozen=True, kw_only=True):
+    """A 3-vector in the world frame (ENU). Units given by the field that holds it."""
+
+    x: float
+    y: float
+    z: float
+
+
+class Quaternion(msgspec.Struct, frozen=True, kw_only=True):
+    """Unit quaternion, world ← body rotation, scalar first (w, x, y, z)."""
+
+    w: float
+    x: float
+    y: float
+    z: float
+
+
+class LinkCounters(msgspec.Struct, frozen=True, kw_only=True):
+    """Drone link counters since the driver started."""
+
+    state_ok: Count = 0
+    """State packets parsed."""
+    state_bad: Count = 0
+    """State packets dropped as malformed."""
+    timeouts: Count = 0
+    """Commands that got no reply in time."""
+
+
+class TargetRange(msgspec.Struct, frozen=True, kw_only=True):
+    """Ranges from one drone to one target within one sample period (paper Sec. II-B)."""
+
+    target: Id
+    """Target id."""
+    samples: Annotated[list[NonNeg], msgspec.Meta(min_length=1, max_length=MAX_RANGE_SAMPLES)]
+    """The f range samples of this period, metres (drone → target distance)."""
+    q: NonNeg
+    """Output-noise variance of one sample, m² (the adapter's σ²; not divided by f)."""
+
+
+class Obstacle(msgspec.Struct, frozen=True, kw_only=True):
+    """An obstacle (vertical cylinder) within a drone's sensing radius."""
+
+    id: Id
+    """Obstacle id."""
+    position: Vec3
+    """Centre, world ENU m."""
+    radius: NonNeg
+    """Radius, m."""
+
+
+class TargetEstimate(msgspec.Struct, frozen=True, kw_only=True):
+    """The executive's state estimate of one ground target (DTSE), world ENU."""
+
+    target: Id
+    x: float
+    """East position, m."""
+    y: float
+    """North position, m."""
+    vx: float
+    """East velocity, m/s."""
+    vy: float
+    """North velocity, m/s."""
+    cov: Annotated[list[float], msgspec.Meta(min_length=16, max_length=16)]
+    """4x4 covariance of (x, y, vx, vy), row-major, 16 floats (m², m²/s, m²/s²)."""
+    true_x: float | None = None
+    """Ground-truth east position if known (sim, mocap), m."""
+    true_y: float | None = None
+    """Ground-truth north position if known, m."""
+    estimation_error_m: NonNeg | None = None
+    """|estimate − truth| in the plane, m, if truth is known."""
+    as_error_m: NonNeg | None = None
+    """Anti-synchronous encirclement error of this target's pair, m."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Messages (tagged)
+# ---------------------------------------------------------------------------------------------
+
+
+class Message(msgspec.Struct, frozen=True, kw_only=True, tag_field="type"):
+    """Common header of every message. Do not publish this class itself."""
+
+    v: int = 0
+    """Schema version; 0 means "not stamped yet". On the wire it must equal SCHEMA_VERSION."""
+    stamp: float = 0.0
+    """Send time, s since the Unix epoch (sender's ``time.time()``)."""
+    seq: int = 0
+    """Per-publisher sequence number, ≥ 0, +1 per sample."""
+    src: str = ""
+    """Publisher name (an id)."""
+
+
+class DroneTelemetry(Message, frozen=True, kw_only=True, tag="telemetry"):
+    """One drone's state as the driver sees it (Tello state packet + link health), ~10 Hz."""
+
+    drone: Id
+    position: Vec3 | None = None
+    """Position estimate, world ENU m, if the driver has one (mocap or mission pad)."""
+    velocity: Vec3
+    """Velocity, world ENU m/s (Tello vgx/vgy/vgz converted by the driver)."""
+    height_m: float
+    """Height above the takeoff point, m (Tello ``h``)."""
+    yaw_deg: float
+    """Yaw, degrees, CCW positive about +z, world frame."""
+    battery_pct: Annotated[int, msgspec.Meta(ge=0, le=100)]
+    """Battery, %."""
+    temp_low_c: float
+    """Lowest motor-board temperature, °C."""
+    temp_high_c: float
+    """Highest motor-board temperature, °C."""
+    link_age_s: NonNeg
+    """Age of the last good state packet, s."""
+    rtt_ms: NonNeg | None = None
+    """Round trip of the last acknowledged command, ms."""
+    flying: bool = False
+    """True between a successful takeoff and landing."""
+    link_state: LinkState = "ok"
+    """``ok``, ``stale`` (state packets late) or ``lost``."""
+    counters: LinkCounters = LinkCounters()
+
+
+class VelocitySetpoint(Message, frozen=True, kw_only=True, tag="setpoint"):
+    """Velocity command for one drone, world frame, from the executive to the driver."""
+
+    drone: Id
+    vx: float
+    """East velocity, m/s."""
+    vy: float
+    """North velocity, m/s."""
+    vz: float
+    """Up velocity, m/s."""
+    yaw_rate_dps: float = 0.0
+    """Yaw rate, deg/s, CCW positive."""
+    source_stamp: NonNeg
+    """``stamp`` of the mocap sample this setpoint was computed from, s (latency measurement)."""
+    ax: float | None = None
+    """East acceleration of the AS control law (its u), m/s², informational."""
+    ay: float | None = None
+    """North acceleration of the AS control law, m/s², informational."""
+
+
+class DroneCommand(Message, frozen=True, kw_only=True, tag="drone_command"):
+    """A discrete command for one drone. Sent as the payload of a query; reply: CommandAck."""
+
+    drone: Id
+    action: DroneAction
+    request_id: Id
+
+
+class CommandAck(Message, frozen=True, kw_only=True, tag="command_ack"):
+    """The driver's answer to a DroneCommand."""
+
+    request_id: Id
+    drone: Id
+    ok: bool
+    error: Text = ""
+    """Empty when ok; else a short reason (e.g. the Tello's error reply or "timeout")."""
+    rtt_ms: NonNeg | None = None
+    """Round trip of the SDK command, ms."""
+
+
+class Pose(Message, frozen=True, kw_only=True, tag="pose"):
+    """A rigid body's pose from motion capture (or the sim backend), world ENU."""
+
+    body: Id
+    """Rigid-body name."""
+    position: Vec3
+    """Position, m."""
+    orientation: Quaternion | None = None
+    """Orientation if tracked."""
+    quality: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 1.0
+    """Tracking quality, 0 (worst) … 1 (best)."""
+    occluded: bool = False
+    """True if the body was not seen in this frame (position is the last known one)."""
+    source_stamp: NonNeg = 0.0
+    """Mocap frame time, s since the Unix epoch (0 if unknown)."""
+
+
+class RangeScan(Message, frozen=True, kw_only=True, tag="range_scan"):
+    """What one drone senses in one sample period (paper Sec. II-B)."""
+
+    drone: Id
+    position: Vec3
+    """The drone's own position, world ENU m."""
+    ranges: Annotated[list[TargetRange], msgspec.Meta(max_length=MAX_LIST)] = []
+    """One entry per target within the sensing radius r2."""
+    obstacles: Annotated[list[Obstacle], msgspec.Meta(max_length=MAX_LIST)] = []
+    """Obstacles within the sensing radius."""
+    source_stamp: NonNeg
+    """Mocap frame time the scan was computed from, s since the Unix epoch."""
+
+
+class ExecutiveState(Message, frozen=True, kw_only=True, tag="exec_state"):
+    """The executive's mission state, published every loop (or at a lower rate)."""
+
+    phase: MissionPhase
+    assignment: Annotated[dict[Id, DroneList], msgspec.Meta(max_length=MAX_LIST)] = {}
+    """CBAA result, target id → drone ids (two per target when complete)."""
+    cbaa_rounds: Count = 0
+    """Rounds CBAA took to reach a conflict-free assignment."""
+    estimates: Annotated[list[TargetEstimate], msgspec.Meta(max_length=MAX_LIST)] = []
+    """Per-target estimates and errors."""
+    loop_rate_hz: NonNeg = 0.0
+    """Measured control-loop rate, Hz."""
+    loop_p99_ms: NonNeg = 0.0
+    """99th percentile of the loop period, ms."""
+    warnings: Annotated[list[Text], msgspec.Meta(max_length=MAX_WARNINGS)] = []
+    """Current warnings, newest last."""
+
+
+class OperatorCommand(Message, frozen=True, kw_only=True, tag="operator_command"):
+    """An operator (UI or CLI) command to the executive. Query payload; reply: OperatorAck."""
+
+    action: OperatorAction
+    drone: Id | None = None
+    """Target drone for per-drone actions (e.g. ``land``); None means all / not applicable."""
+    request_id: Id
+    operator: Id
+    """Who asked (operator identity, an id)."""
+
+
+class OperatorAck(Message, frozen=True, kw_only=True, tag="operator_ack"):
+    """The executive's answer to an OperatorCommand."""
+
+    request_id: Id
+    ok: bool
+    message: Text = ""
+
+
+ANY_MESSAGE_TYPES: Final = (
+    DroneTelemetry,
+    VelocitySetpoint,
+    DroneCommand,
+    CommandAck,
+    Pose,
+    RangeScan,
+    ExecutiveState,
+    OperatorCommand,
+    OperatorAck,
+)
+"""Every concrete message type."""
+
+AnyMessage = (
+    DroneTelemetry
+    | VelocitySetpoint
+    | DroneCommand
+    | CommandAck
+    | Pose
+    | RangeScan
+    | ExecutiveState
+    | OperatorCommand
+    | OperatorAck
+)
+
+M = TypeVar("M", bound=Message)
+
+_ENCODER: Final = msgspec.json.Encoder()
+_DECODERS: dict[Any, msgspec.json.Decoder[Any]] = {}
+_DECODERS_LOCK = threading.Lock()
+
+
+def _decoder(tp: Any) -> msgspec.json.Decoder[Any]:
+    dec = _DECODERS.get(tp)
+    if dec is None:
+        with _DECODERS_LOCK:
+            dec = _DECODERS.get(tp)
+            if dec is None:
+                dec = msgspec.json.Decoder(tp)
+                _DECODERS[tp] = dec
+    return dec
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation
+# ---------------------------------------------------------------------------------------------
+
+
+def is_valid_id(value: object) -> bool:
+    """True if `value` is a str matching :data:`ID_PATTERN`."""
+    return isinstance(value, str) and _ID_RE.match(value) is not None
+
+
+def _first_nonfinite(obj: Any, path: str) -> str | None:
+    """Path of the first non-finite float inside `obj` (struct, list, dict), or None."""
+    if isinstance(obj, float):
+        return None if math.isfinite(obj) else path
+    if isinstance(obj, msgspec.Struct):
+        for name in obj.__struct_fields__:
+            bad = _first_nonfinite(getattr(obj, name), f"{path}.{name}")
+            if bad is not None:
+                return bad
+        return None
+    if isinstance(obj, list | tuple):
+        for i, item in enumerate(obj):
+            bad = _first_nonfinite(item, f"{path}[{i}]")
+            if bad is not None:
+                return bad
+        return None
+    if isinstance(obj, dict):
+        for k, item in obj.items():
+            bad = _first_nonfinite(item, f"{path}[{k!r}]")
+            if bad is not None:
+                return bad
+    return None
+
+
+def validate(msg: Message) -> tuple[str, str] | None:
+    """Checks msgspec's decoder cannot express. Returns (reason, detail) or None if valid.
+
+    Header: version, stamp > 0 and finite, seq ≥ 0, src an id. Body: every float finite; an
+    assignment holds at most MAX_ASSIGNED_DRONES drones.
+    """
+    if msg.v != SCHEMA_VERSION:
+        return REJECT_VERSION, f"v={msg.v!r}, expected {SCHEMA_VERSION}"
+    if not (math.isfinite(msg.stamp) and msg.stamp > 0.0):
+        return REJECT_HEADER, f"stamp={msg.stamp!r} must be finite and > 0"
+    if msg.seq < 0:
+        return REJECT_HEADER, f"seq={msg.seq} must be >= 0"
+    if not is_valid_id(msg.src):
+        return REJECT_BAD_ID, f"src={msg.src[:80]!r} is not an id"
+    bad = _first_nonfinite(msg, "$")
+    if bad is not None:
+        return REJECT_NONFINITE, f"non-finite number at {bad}"
+    if isinstance(msg, ExecutiveState):
+        n = sum(len(d) for d in msg.assignment.values())
+        if n > MAX_ASSIGNED_DRONES:
+            return REJECT_TOO_LARGE, f"assignment holds {n} drones > {MAX_ASSIGNED_DRONES}"
+    return None
+
+
+def _classify_validation_error(text: str) -> str:
+    """Map a msgspec ValidationError text to a REJECT_* reason."""
+    if "Number out of range" in text:
+        return REJECT_NONFINITE
+    if "matching regex" in text:
+        return REJECT_BAD_ID
+    if "of length <=" in text:
+        return REJECT_TOO_LARGE
+    if "of length >=" in text:
+        return REJECT_SCHEMA
+    if "at `$.type`" in text and "Invalid value" in text:
+        return REJECT_WRONG_TYPE
+    if (">=" in text or "<=" in text) and "Expected `" in text:
+        return REJECT_RANGE
+    return REJECT_SCHEMA
+
+
+_NONFINITE_NEAR_RE: Final = re.compile(rb"(?:^|[\s:,\[])[-+]?(?:nan|inf)", re.IGNORECASE)
+_BYTE_POS_RE: Final = re.compile(r"\(byte (\d+)\)")
+
+
+def _classify_decode_error(text: str, data: bytes) -> str:
+    """Map a msgspec DecodeError to a reason; a NaN/Infinity literal counts as nonfinite."""
+    found = _BYTE_POS_RE.search(text)
+    if found is not None:
+        pos = int(found.group(1))
+        if _NONFINITE_NEAR_RE.search(data[max(0, pos - 12) : pos + 12]) is not None:
+            return REJECT_NONFINITE
+    return REJECT_MALFORMED
+
+
+# ---------------------------------------------------------------------------------------------
+# Stats and logging
+# ---------------------------------------------------------------------------------------------
+
+
+class DecodeStats:
+    """Counts accepted and rejected payloads per (message type, reason); rate-limited logs.
+
+    Thread-safe (Zenoh calls subscribers from its own threads). One instance per subscriber or
+    per process, as you like; there is no module-level instance.
+
+    Args:
+        name: shown in log lines (e.g. the subscriber's key expression).
+        log_interval_s: at most one log line per (type, reason) per this many seconds.
+        clock: monotonic clock in seconds (injected for tests).
+        logger: where log lines go.
+    """
+
+    def __init__(
+        self,
+        name: str = "",
+        *,
+        log_interval_s: float = 10.0,
+        clock: Callable[[], float] = time.monotonic,
+        logger: logging.Logger | None = None,
+    ) -> None:
+        self.name = name
+        self.log_interval_s = float(log_interval_s)
+        self._clock = clock
+        self._log = logger or log
+        self._lock = threading.Lock()
+        self._accepted: dict[str, int] = {}
+        self._rejected: dict[tuple[str, str], int] = {}
+        self._last_log: dict[tuple[str, str], float] = {}
+        self._suppressed: dict[tuple[str, str], int] = {}
+        self.log_lines = 0
+        """Number of log lines emitted (for tests of the rate limit)."""
+
+    def accept(self, type_name: str) -> None:
+        """Count one accepted payload of `type_name`."""
+        with self._lock:
+            self._accepted[type_name] = self._accepted.get(type_name, 0) + 1
+
+    def reject(self, type_name: str, reason: str, detail: str = "") -> None:
+        """Count one rejected payload and log it unless (type, reason) logged recently."""
+        key = (type_name, reason)
+        with self._lock:
+            self._rejected[key] = self._rejected.get(key, 0) + 1
+            now = self._clock()
+            last = self._last_log.get(key)
+            if last is not None and now - last < self.log_interval_s:
+                self._suppressed[key] = self._suppressed.get(key, 0) + 1
+                return
+            self._last_log[key] = now
+            suppressed = self._suppressed.pop(key, 0)
+            total = self._rejected[key]
+            self.log_lines += 1
+        more = f" (+{suppressed} more since last report)" if suppressed else ""
+        self._log.warning(
+            "%s: rejected %s payload: %s%s%s [total %d]",
+            self.name or "decode",
+            type_name,
+            reason,
+            f" ({detail})" if detail else "",
+            more,
+            total,
+        )
+
+    def accepted(self, type_name: str | None = None) -> int:
+        """Accepted payloads of `type_name`, or of all types."""
+        with self._lock:
+            if type_name is None:
+                return sum(self._accepted.values())
+            return self._accepted.get(type_name, 0)
+
+    def rejected(self, type_name: str | None = None, reason: str | None = None) -> int:
+        """Rejected payloads matching `type_name` and `reason` (None matches any)."""
+        with self._lock:
+            return sum(
+                n
+                for (t, r), n in self._rejected.items()
+                if (type_name is None or t == type_name) and (reason is None or r == reason)
+            )
+
+    def snapshot(self) -> dict[str, Any]:
+        """Plain-dict copy: ``{"accepted": {type: n}, "rejected": {"type/reason": n}}``."""
+        with self._lock:
+            return {
+                "accepted": dict(self._accepted),
+                "rejected": {f"{t}/{r}": n for (t, r), n in self._rejected.items()},
+            }
+
+
+# ---------------------------------------------------------------------------------------------
+# Encode / decode
+# ---------------------------------------------------------------------------------------------
+
+
+def stamped(msg: M, *, src: str, seq: int, stamp: float | None = None) -> M:
+    """Copy of `msg` with the header filled in (v=SCHEMA_VERSION, stamp=time.time() if None)."""
+    return msgspec.structs.replace(
+        msg,
+        v=SCHEMA_VERSION,
+        stamp=time.time() if stamp is None else stamp,
+        seq=seq,
+        src=src,
+    )
+
+
+def encode(msg: Message) -> bytes:
+    """JSON bytes of a stamped, valid message.
+
+    Raises:
+        InvalidMessage: unstamped header, non-finite float, bad id, or too large.
+    """
+    if not isinstance(msg, ANY_MESSAGE_TYPES):
+        raise InvalidMessage(REJECT_SCHEMA, f"not a message type: {type(msg).__name__}")
+    problem = validate(msg)
+    if problem is not None:
+        raise InvalidMessage(*problem)
+    data = _ENCODER.encode(msg)
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise InvalidMessage(REJECT_OVERSIZE, f"{len(data)} bytes > {MAX_PAYLOAD_BYTES}")
+    # Constraints (id patterns, sizes, ranges) are only checked by the decoder: round-trip to be
+    # sure the receiver will accept what we send.
+    try:
+        _decoder(type(msg)).decode(data)
+    except msgspec.ValidationError as exc:
+        raise InvalidMessage(_classify_validation_error(str(exc)), str(exc)) from None
+    return data
+
+
+def _as_bytes(data: object) -> bytes | None:
+    if isinstance(data, bytes):
+        return data
+    if isinstance(data, bytearray | memoryview):
+        return bytes(data)
+    to_bytes = getattr(data, "to_bytes", None)  # zenoh.ZBytes
+    if callable(to_bytes):
+        try:
+            out = to_bytes()
+        except Exception:
+            return None
+        return out if isinstance(out, bytes) else None
+    return None
+
+
+def _decode_as(data: object, tp: Any, type_name: str, stats: DecodeStats | None) -> Any:
+    def reject(reason: str, detail: str) -> None:
+        if stats is not None:
+            stats.reject(type_name, reason, detail)
+        else:
+            log.debug("rejected %s payload: %s (%s)", type_name, reason, detail)
+
+    try:
+        raw = _as_bytes(data)
+        if raw is None:
+            reject(REJECT_MALFORMED, f"payload is {type(data).__name__}, not bytes")
+            return None
+        if len(raw) > MAX_PAYLOAD_BYTES:
+            reject(REJECT_OVERSIZE, f"{len(raw)} bytes > {MAX_PAYLOAD_BYTES}")
+            return None
+        try:
+            msg = _decoder(tp).decode(raw)
+        except msgspec.ValidationError as exc:
+            text = str(exc)
+            reject(_classify_validation_error(text), text[:200])
+            return None
+        except msgspec.DecodeError as exc:
+            text = str(exc)
+            reject(_classify_decode_error(text, raw), text[:200])
+            return None
+        problem = validate(msg)
+        if problem is not None:
+            reject(*problem)
+            return None
+        if stats is not None:
+            stats.accept(type(msg).__name__)
+        return msg
+    except Exception as exc:  # never raise into a loop, whatever msgspec does
+        reject(REJECT_INTERNAL, repr(exc)[:200])
+        return None
+
+
+def decode(data: object, expected_type: type[M], stats: DecodeStats | None = None) -> M | None:
+    """Decode `data` (bytes or zenoh.ZBytes) as `expected_type`; None if it is not valid.
+
+    Never raises. A rejection is counted (and rate-limit logged) in `stats`; without `stats` it is
+    only logged at DEBUG level.
+    """
+    return _decode_as(data, expected_type, expected_type.__name__, stats)
+
+
+def decode_any(data: object, stats: DecodeStats | None = None) -> Message | None:
+    """Decode any message type (dispatch on the ``type`` tag); None if not valid. Never raises.
+
+    Rejections are counted under the type name ``"any"``.
+    """
+    return _decode_as(data, AnyMessage, "any", stats)

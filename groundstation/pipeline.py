@@ -1,0 +1,170 @@
+"""The executive's algorithmic core: CBAA -> estimator -> AS controller, one object, no I/O.
+
+Time, data and randomness are passed in. The batch simulator (`groundstation sim`), the
+hardware-in-the-loop dry run and real flights all drive this same class.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from groundstation.algorithms.cbaa import NO_TARGET, CbaaParams, CbaaResult, cbaa_two_per_target
+from groundstation.algorithms.dtse import DtseParams, RangeFrame, TargetEstimator
+from groundstation.algorithms.encirclement import (
+    EncirclementParams,
+    Forces,
+    VehicleLimits,
+    acceleration_law,
+    limit_horizontal,
+    preset_shape,
+    velocity_setpoint,
+)
+from groundstation.algorithms.safety import PathModel, SafetyReport, separation_filter
+
+
+@dataclass
+class StepOutput:
+    u: np.ndarray  # (N, 3) accelerations of eq. 17 after the separation filter (m/s^2)
+    velocity_setpoint: np.ndarray  # (N, 3) m/s after limits and the filter
+    forces: Forces  # the paper's pseudo-forces, before the filter
+    safety: SafetyReport
+
+
+class EncirclementPipeline:
+    """Holds the assignment, the target estimates and the last setpoints of one fleet."""
+
+    def __init__(
+        self,
+        n_drones: int,
+        n_targets: int,
+        cbaa: CbaaParams,
+        dtse: DtseParams,
+        control: EncirclementParams,
+        limits: VehicleLimits,
+        *,
+        sensing_radius_m: float,
+        path_model: PathModel = "double_integrator",
+        lookahead_s: float = 1.0,
+        separation_margin_m: float = 0.05,
+    ) -> None:
+        self.n_drones = n_drones
+        self.n_targets = n_targets
+        self.cbaa_params = cbaa
+        self.control = control
+        self.limits = limits
+        self.sensing_radius_m = sensing_radius_m
+        self.path_model = path_model
+        self.lookahead_s = lookahead_s  # velocity vehicles: how far ahead the filter looks
+        self.margin_m = separation_margin_m
+        self.estimator = TargetEstimator(n_targets, dtse)
+        self.pairs = np.full((n_targets, 2), NO_TARGET, dtype=int)
+        self.target_of = np.full(n_drones, NO_TARGET, dtype=int)
+        self.role = np.zeros(n_drones)
+        self.last_assignment: CbaaResult | None = None
+        self.available = np.ones(n_drones, dtype=bool)
+        self._last_setpoint = np.zeros((n_drones, 3))
+
+    # --- assignment -------------------------------------------------------------------------
+    def assign(
+        self, drone_pos: np.ndarray, frame: RangeFrame, rng: np.random.Generator
+    ) -> CbaaResult:
+        """Run CBAA on the mean measured ranges; drones marked unavailable take no part."""
+        seen = frame.seen
+        mean_range = np.full(seen.shape, np.nan)
+        mean_range[seen] = frame.samples[seen].mean(axis=1)
+        mean_range[~self.available] = np.nan
+        pos = np.where(self.available[:, None], drone_pos, np.nan)
+        result = cbaa_two_per_target(pos, mean_range, self.cbaa_params, rng)
+        self.last_assignment = result
+        self.pairs = result.pairs(self.n_targets)
+        self.target_of = result.drone_target.copy()
+        self._set_roles(drone_pos, frame)
+        return result
+
+    def _set_roles(self, drone_pos: np.ndarray, frame: RangeFrame) -> None:
+        """Drone i of each pair goes to s + P, drone g to s - P (Assumption 5, AS manner).
+
+        Which of the two is i is free; take the one on the +P side so they do not cross over.
+        """
+        self.role = np.zeros(self.n_drones)
+        shape = preset_shape(0.0, self.control)
+        for i, g in self.pairs:
+            if i < 0 or g < 0:
+                continue
+            if np.dot(drone_pos[i, :2] - drone_pos[g, :2], shape) < 0:
+                i, g = g, i
+            self.role[i], self.role[g] = 1.0, -1.0
+
+    def set_available(self, drone: int, available: bool) -> None:
+        self.available[drone] = available
+
+    # --- one control period -----------------------------------------------------------------
+    def step(
+        self,
+        tau_s: float,
+        dt_s: float,
+        drone_pos: np.ndarray,
+        drone_vel: np.ndarray,
+        frame: RangeFrame,
+        obstacle_xy: np.ndarray,
+        obstacle_radius: np.ndarray,
+    ) -> StepOutput:
+        """Estimate every target from `frame`, then compute u and the velocity setpoint."""
+        self.estimator.step(dt_s, frame, self.pairs)
+        est = self.estimator
+        target_of = np.where(self.available, self.target_of, NO_TARGET)
+        # A lost track is not chased: its pair circles the last measured position.
+        lost = est.lost
+        target_xy = np.where(lost[:, None], est.hold_xy, est.eta[:, :2])
+        target_v = np.where(lost[:, None], 0.0, est.eta[:, 2:])
+        forces = acceleration_law(
+            tau_s,
+            drone_pos,
+            drone_vel,
+            target_of,
+            self.role,
+            target_xy,
+            target_v,
+            est.initialised,
+            obstacle_xy,
+            obstacle_radius,
+            self.control,
+            sensing_radius_m=self.sensing_radius_m,
+        )
+        t = self.control.horizon_s
+        d_drone = 2 * self.control.r_safe_m + self.margin_m
+        d_obstacle = self.control.r_safe_m + self.margin_m
+        if self.path_model == "double_integrator":
+            # Filter the mean velocity over the period, then back to u: displacement dt * v-bar.
+            # Only the next sample x^(k+1) is constrained: eq. 17 leaves an undamped velocity
+            # mode (v+ = 2 v-bar - v), and constraining mid-period points feeds it.
+            v_bar = drone_vel + 0.5 * dt_s * forces.u
+            v_bar, safety = separation_filter(
+                drone_pos, drone_vel, v_bar, dt_s, d_drone, obstacle_xy, obstacle_radius,
+                d_obstacle, model="double_integrator", substeps=1, active=self.available,
+            )  # fmt: skip
+            u = forces.u.copy()
+            u[:, :2] = (2.0 / dt_s) * (v_bar[:, :2] - drone_vel[:, :2])
+            v_sp = v_bar
+        else:
+            v_sp = velocity_setpoint(forces.u, drone_vel, self._last_setpoint, t, dt_s, self.limits)
+            v_sp, safety = separation_filter(
+                drone_pos,
+                drone_vel,
+                v_sp,
+                max(self.lookahead_s, dt_s),
+                d_drone,
+                obstacle_xy,
+                obstacle_radius,
+                d_obstacle,
+                model="velocity",
+                substeps=1,
+                active=self.available,
+            )  # fmt: skip (the path is linear in s: its end is the worst point)
+            v_sp = limit_horizontal(v_sp, self.limits.max_speed_mps)
+            u = forces.u
+        v_sp[~self.available] = 0.0
+        self._last_setpoint = v_sp
+        return StepOutput(u, v_sp, forces, safety)

@@ -1,0 +1,79 @@
+"""The JSON report shared by `sim`, `demo` and `dryrun` (keys as in DESIGN.md).
+
+Steady state is the second half of the run. Errors in metres; NaN samples (no estimate yet, no
+pair) are left out, and a statistic with no samples is null.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from groundstation.sim import SimResult
+
+
+def _stats(values: np.ndarray) -> dict[str, float | None]:
+    v = values[np.isfinite(values)]
+    if v.size == 0:
+        return {"mean": None, "p95": None, "final": None}
+    finite = values[np.isfinite(values)]
+    return {
+        "mean": float(np.mean(v)),
+        "p95": float(np.percentile(v, 95)),
+        "final": float(finite[-1]),
+    }
+
+
+def error_block(errors: np.ndarray, target_ids: list[str]) -> dict[str, Any]:
+    """Steady-state {mean, p95, final, per_target} of a (K, M) error series."""
+    steady = errors[errors.shape[0] // 2 :]
+    block: dict[str, Any] = _stats(steady.ravel())
+    # `final` over all targets: the mean of each target's last value.
+    finals = [_stats(steady[:, j])["final"] for j in range(steady.shape[1])]
+    finals = [f for f in finals if f is not None]
+    block["final"] = float(np.mean(finals)) if finals else None
+    block["per_target"] = {tid: _stats(steady[:, j]) for j, tid in enumerate(target_ids)}
+    return block
+
+
+def sim_report(result: SimResult) -> dict[str, Any]:
+    drones, targets = result.drone_ids, result.target_ids
+    steady_nees = result.nees[result.nees.shape[0] // 2 :]
+    assignment = {
+        targets[j]: [drones[i] for i in pair if i >= 0] for j, pair in enumerate(result.pairs)
+    }
+    return {
+        "scenario": result.scenario.name,
+        "seed": result.seed,
+        "steps": int(result.time_s.shape[0]),
+        "dt_s": result.dt_s,
+        "drones": len(drones),
+        "targets": len(targets),
+        "estimator": result.scenario.estimator.mode,
+        "estimation_error_m": error_block(result.estimation_error_m, targets),
+        "as_error_m": error_block(result.as_error_m, targets),
+        "nees_mean": _finite_or_none(
+            np.nanmean(steady_nees) if np.isfinite(steady_nees).any() else math.nan
+        ),
+        "min_separation_m": _finite_or_none(result.min_separation_m),
+        "min_obstacle_clearance_m": _finite_or_none(result.min_obstacle_clearance_m),
+        "collisions": result.collisions,
+        "assignment": assignment,
+        "cbaa_rounds": result.cbaa_rounds,
+        "cbaa_messages": result.cbaa_messages,
+        "cbaa_converged": result.cbaa_converged,
+        "uncovered_targets": [targets[j] for j in result.uncovered],
+        "spare_drones": [drones[i] for i in result.spares],
+    }
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def write_json(report: dict[str, Any], path: str | Path) -> None:
+    Path(path).write_text(json.dumps(report, indent=2, sort_keys=False) + "\n")

@@ -1,0 +1,289 @@
+"""Scenario files: the world, the sensing and every algorithm parameter, validated.
+
+A scenario is TOML, decoded strictly: unknown keys, wrong types, out-of-range and non-finite
+numbers are a `ConfigError` naming the field (e.g. ``sensing.r2_m``). Built-in scenarios live in
+``groundstation/scenarios/*.toml``; `load_scenario` also takes a path to a file of the same form.
+
+Units: metres, seconds, m/s, m/s^2; `accel_variance` is Q of eq. 3 in m^2/s^4 (Q = value * I),
+`range_variance` is q of Sec. II-B in m^2 (the text's Var{eps} = q_i).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+
+from groundstation.algorithms.cbaa import CbaaParams
+from groundstation.algorithms.dtse import DtseParams
+from groundstation.algorithms.encirclement import EncirclementParams, VehicleLimits
+from groundstation.errors import ConfigError
+
+Positive = Annotated[float, msgspec.Meta(gt=0)]
+NonNegative = Annotated[float, msgspec.Meta(ge=0)]
+Ident = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
+Vec2 = Annotated[list[float], msgspec.Meta(min_length=2, max_length=2)]
+Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
+
+
+class _Strict(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class DroneSpec(_Strict):
+    id: Ident
+    position: Vec3  # m, world frame; z is the start height (0 = on the ground)
+    address: str | None = None  # Tello IP (missions); fake Tellos get loopback addresses
+
+
+class TargetSpec(_Strict):
+    id: Ident
+    position: Vec2  # m
+    velocity: Vec2 = msgspec.field(default_factory=lambda: [0.0, 0.0])  # m/s
+
+
+class ObstacleSpec(_Strict):
+    id: Ident
+    position: Vec2  # m, centre of a vertical pillar
+    radius: NonNegative = 0.0  # m; 0 = the paper's point obstacle
+
+
+class TargetModelSpec(_Strict):
+    accel_variance: Positive = 0.05  # Q of eq. 3 (m^2/s^4)
+    speed_limit_mps: NonNegative = 0.0  # 0 = none (the paper's model)
+    arena: Annotated[list[float], msgspec.Meta(min_length=4, max_length=4)] | None = None
+    # [xmin, xmax, ymin, ymax] m; targets are pushed back within wall_margin_m of a wall
+    wall_margin_m: Positive = 0.5
+    wall_accel_mps2: NonNegative = 1.0
+    min_spacing_m: NonNegative = 0.0  # targets steer apart below this distance (0: never)
+
+
+class SensingSpec(_Strict):
+    range_variance: NonNegative = 0.005  # q (m^2)
+    samples_per_period: Annotated[int, msgspec.Meta(ge=1, le=64)] = 10  # f
+    r1_m: Positive = 12.0  # communication radius
+    r2_m: Positive = 6.0  # measurement radius
+
+
+class AssignmentSpec(_Strict):
+    eps_tilde: Annotated[float, msgspec.Meta(gt=1)] = 1.5
+    max_rounds: Annotated[int, msgspec.Meta(ge=1, le=100_000)] = 500
+
+
+class EstimatorSpec(_Strict):
+    mode: Literal["dtse", "fused"] = "dtse"
+    accel_variance: Positive | None = None  # Q the estimator assumes; default target_model's
+    variance: Literal["averaged", "paper"] = "averaged"
+    init_velocity_std_mps: Positive = 0.5
+    init_along_std_m: Positive = 0.3
+    lost_after_s: Positive = 3.0
+    reinit_std_m: Positive = 3.0
+
+
+class ControllerSpec(_Strict):
+    horizon_s: Positive | None = None  # t of eq. 14-17; default: dt_s
+    rho_m: Positive = 0.5
+    nu_bar: Positive = 1.0 / 24.0
+    orbit_sample_s: Positive | None = None  # default: dt_s (w = nu_bar pi / this)
+    gamma1: NonNegative = 0.05
+    gamma2: NonNegative = 0.005
+    r_safe_m: Positive = 0.2
+    delta_r_m: NonNegative = 0.1
+    eps_cap: NonNegative = 2.0
+    altitude_m: float = 2.0
+
+
+class VehicleSpec(_Strict):
+    model: Literal["double_integrator", "tello"] = "double_integrator"
+    max_speed_mps: Positive = 1.0  # tello only: horizontal speed limit
+    max_accel_mps2: Positive = 2.0  # tello only: setpoint change limit
+    lag_s: Positive = 0.25  # tello only: first-order velocity response
+
+
+class Scenario(_Strict, kw_only=True):
+    name: Ident
+    description: str = ""
+    dt_s: Positive  # control / sample period t
+    steps: Annotated[int, msgspec.Meta(ge=1, le=1_000_000)] = 300
+    drones: Annotated[list[DroneSpec], msgspec.Meta(min_length=2, max_length=1000)]
+    targets: Annotated[list[TargetSpec], msgspec.Meta(min_length=1, max_length=500)]
+    obstacles: list[ObstacleSpec] = msgspec.field(default_factory=list)
+    target_model: TargetModelSpec = msgspec.field(default_factory=TargetModelSpec)
+    sensing: SensingSpec = msgspec.field(default_factory=SensingSpec)
+    assignment: AssignmentSpec = msgspec.field(default_factory=AssignmentSpec)
+    estimator: EstimatorSpec = msgspec.field(default_factory=EstimatorSpec)
+    controller: ControllerSpec = msgspec.field(default_factory=ControllerSpec)
+    vehicle: VehicleSpec = msgspec.field(default_factory=VehicleSpec)
+
+    # Parameter objects for the algorithms.
+    def cbaa_params(self) -> CbaaParams:
+        return CbaaParams(
+            comm_radius_m=self.sensing.r1_m,
+            sensing_radius_m=self.sensing.r2_m,
+            eps_tilde=self.assignment.eps_tilde,
+            max_rounds=self.assignment.max_rounds,
+        )
+
+    def dtse_params(self) -> DtseParams:
+        e = self.estimator
+        return DtseParams(
+            accel_variance=e.accel_variance or self.target_model.accel_variance,
+            mode=e.mode,
+            variance=e.variance,
+            init_velocity_std_mps=e.init_velocity_std_mps,
+            init_along_std_m=e.init_along_std_m,
+            lost_after_s=e.lost_after_s,
+            reinit_std_m=e.reinit_std_m,
+        )
+
+    def encirclement_params(self) -> EncirclementParams:
+        c = self.controller
+        return EncirclementParams(
+            horizon_s=c.horizon_s or self.dt_s,
+            rho_m=c.rho_m,
+            nu_bar=c.nu_bar,
+            orbit_sample_s=c.orbit_sample_s or self.dt_s,
+            gamma1=c.gamma1,
+            gamma2=c.gamma2,
+            r_safe_m=c.r_safe_m,
+            delta_r_m=c.delta_r_m,
+            eps_cap=c.eps_cap,
+            comm_radius_m=self.sensing.r1_m,
+            altitude_m=c.altitude_m,
+        )
+
+    def vehicle_limits(self) -> VehicleLimits:
+        v = self.vehicle
+        return VehicleLimits(max_speed_mps=v.max_speed_mps, max_accel_mps2=v.max_accel_mps2)
+
+
+_PATH_RE = re.compile(r"at `\$\.?([^`]*)`")
+
+
+def _field_of(error: msgspec.ValidationError) -> str:
+    match = _PATH_RE.search(str(error))
+    path = match.group(1) if match else ""
+    path = re.sub(r"\[(\d+)\]", r"[\1]", path)
+    field = str(error).split(" - at ")[0]
+    unknown = re.search(r"unknown field `([^`]+)`", field)
+    if unknown:
+        return f"{path}.{unknown.group(1)}".lstrip(".")
+    missing = re.search(r"missing required field `([^`]+)`", field)
+    if missing:
+        return f"{path}.{missing.group(1)}".lstrip(".")
+    return path or "scenario"
+
+
+def _check_finite(obj: object, path: str) -> None:
+    if isinstance(obj, float):
+        if not math.isfinite(obj):
+            raise ConfigError(path, f"must be a finite number, got {obj}")
+    elif isinstance(obj, msgspec.Struct):
+        for name in obj.__struct_fields__:
+            _check_finite(getattr(obj, name), f"{path}.{name}".lstrip("."))
+    elif isinstance(obj, list):
+        for k, item in enumerate(obj):
+            _check_finite(item, f"{path}[{k}]")
+
+
+def _check_consistency(sc: Scenario) -> None:
+    for kind, items in (
+        ("drones", sc.drones),
+        ("targets", sc.targets),
+        ("obstacles", sc.obstacles),
+    ):
+        seen: set[str] = set()
+        for k, item in enumerate(items):
+            if item.id in seen:
+                raise ConfigError(f"{kind}[{k}].id", f"duplicate id {item.id!r}")
+            seen.add(item.id)
+    arena = sc.target_model.arena
+    if arena is not None and not (arena[0] < arena[1] and arena[2] < arena[3]):
+        raise ConfigError("target_model.arena", "must be [xmin, xmax, ymin, ymax] with min < max")
+
+
+def parse_scenario(
+    text: str | bytes, source: str = "<scenario>", overrides: list[str] | None = None
+) -> Scenario:
+    """Decode and validate a scenario; raises ConfigError naming the offending field.
+
+    `overrides` are ``section.key=value`` strings (value in TOML syntax) applied before
+    validation, e.g. ``sensing.r2_m=4`` or ``estimator.mode="fused"``.
+    """
+    if isinstance(text, bytes):
+        text = text.decode("utf-8", errors="replace")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(source, f"not valid TOML: {exc}") from None
+    for item in overrides or []:
+        _apply_override(data, item)
+    try:
+        sc = msgspec.convert(data, type=Scenario)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(_field_of(exc), str(exc).split(" - at ")[0]) from None
+    _check_finite(sc, "")
+    _check_consistency(sc)
+    return sc
+
+
+def _apply_override(data: dict, item: str) -> None:
+    key, sep, raw = item.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError("--set", f"expected section.key=value, got {item!r}")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()  # a bare word is taken as a string
+    *parents, leaf = key.strip().split(".")
+    node = data
+    for part in parents:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(key, f"{part!r} is not a section")
+        node = child
+    node[leaf] = value
+
+
+def builtin_names() -> list[str]:
+    files = resources.files("groundstation") / "scenarios"
+    return sorted(p.name[: -len(".toml")] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+@dataclass(frozen=True)
+class ScenarioInfo:
+    name: str
+    description: str
+    drones: int
+    targets: int
+    obstacles: int
+
+
+def load_scenario(name_or_path: str, overrides: list[str] | None = None) -> Scenario:
+    """A built-in scenario by name, or a TOML file by path."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" and path.exists():
+        return parse_scenario(path.read_bytes(), str(path), overrides)
+    if name_or_path in builtin_names():
+        text = (
+            resources.files("groundstation") / "scenarios" / f"{name_or_path}.toml"
+        ).read_bytes()
+        return parse_scenario(text, name_or_path, overrides)
+    known = ", ".join(builtin_names())
+    raise ConfigError("scenario", f"unknown scenario {name_or_path!r} (known: {known})")
+
+
+def describe_builtins() -> list[ScenarioInfo]:
+    out = []
+    for name in builtin_names():
+        sc = load_scenario(name)
+        out.append(
+            ScenarioInfo(name, sc.description, len(sc.drones), len(sc.targets), len(sc.obstacles))
+        )
+    return out

@@ -1,0 +1,197 @@
+"""Closed-loop batch simulation: the world of `sim_backend.world` driven by the pipeline.
+
+`run_scenario` returns a `SimResult` (arrays over time); `groundstation.report` turns it into the
+JSON report and `groundstation.plotting` into figures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from groundstation.algorithms.dtse import RangeFrame
+from groundstation.pipeline import EncirclementPipeline
+from groundstation.scenario import Scenario
+from sim_backend.world import (
+    DroneFleetState,
+    TargetField,
+    double_integrator_step,
+    sense_ranges,
+    velocity_lag_step,
+)
+
+# Positions checked between samples for separation and clearance, for velocity-controlled
+# vehicles whose continuous motion is modelled. The paper's double integrator is a discrete-time
+# model (eq. 1): it is checked at its sample instants x^(k), as the paper's results are.
+SUBSTEPS = 8
+
+
+@dataclass
+class SimResult:
+    scenario: Scenario
+    seed: int
+    dt_s: float
+    time_s: np.ndarray  # (K,)
+    drone_pos: np.ndarray  # (K, N, 3) at each sample
+    target_state: np.ndarray  # (K, M, 4) true
+    estimate: np.ndarray  # (K, M, 4) estimated (NaN before initialisation)
+    covariance: np.ndarray  # (K, M, 4, 4)
+    estimation_error_m: np.ndarray  # (K, M) ||s_hat - s||, NaN before initialisation
+    as_error_m: np.ndarray  # (K, M) ||(F x_i - s) + (F x_g - s)||, NaN without a pair
+    nees: np.ndarray  # (K, M) e^T zeta^-1 e (4 dof), NaN before initialisation
+    min_separation_m: float  # smallest drone-drone distance, along the paths
+    min_obstacle_clearance_m: float  # smallest drone-to-obstacle-surface distance
+    collisions: int  # (pair, step) events below 2 r~ plus (drone, obstacle, step) below r~
+    pairs: np.ndarray  # (M, 2)
+    cbaa_rounds: int
+    cbaa_messages: int
+    cbaa_converged: bool
+    uncovered: list[int]
+    spares: list[int]
+
+    @property
+    def drone_ids(self) -> list[str]:
+        return [d.id for d in self.scenario.drones]
+
+    @property
+    def target_ids(self) -> list[str]:
+        return [t.id for t in self.scenario.targets]
+
+
+def build_pipeline(sc: Scenario) -> EncirclementPipeline:
+    return EncirclementPipeline(
+        len(sc.drones),
+        len(sc.targets),
+        sc.cbaa_params(),
+        sc.dtse_params(),
+        sc.encirclement_params(),
+        sc.vehicle_limits(),
+        sensing_radius_m=sc.sensing.r2_m,
+        path_model="double_integrator" if sc.vehicle.model == "double_integrator" else "velocity",
+    )
+
+
+def run_scenario(
+    sc: Scenario,
+    seed: int = 0,
+    steps: int | None = None,
+    pipeline: EncirclementPipeline | None = None,
+) -> SimResult:
+    """Simulate `steps` periods of `sc` (default: the scenario's) with generator seed `seed`.
+
+    `pipeline` replaces the one built from the scenario (benchmarks pass an instrumented one).
+    """
+    steps = sc.steps if steps is None else steps
+    rng = np.random.default_rng(seed)
+    dt = sc.dt_s
+    n, m = len(sc.drones), len(sc.targets)
+    fleet = DroneFleetState(
+        position=np.array([d.position for d in sc.drones], dtype=float),
+        velocity=np.zeros((n, 3)),
+    )
+    arena = tuple(sc.target_model.arena) if sc.target_model.arena else None
+    targets = TargetField(
+        state=np.array([[*t.position, *t.velocity] for t in sc.targets], dtype=float),
+        accel_variance=sc.target_model.accel_variance,
+        speed_limit_mps=sc.target_model.speed_limit_mps,
+        arena=arena,
+        wall_margin_m=sc.target_model.wall_margin_m,
+        wall_accel_mps2=sc.target_model.wall_accel_mps2,
+        min_spacing_m=sc.target_model.min_spacing_m,
+    )
+    obs_xy = np.array([o.position for o in sc.obstacles], dtype=float).reshape(-1, 2)
+    obs_r = np.array([o.radius for o in sc.obstacles], dtype=float)
+    q = np.full(n, sc.sensing.range_variance)
+    r_safe = sc.controller.r_safe_m
+    pipe = build_pipeline(sc) if pipeline is None else pipeline
+
+    rec_pos = np.empty((steps, n, 3))
+    rec_target = np.empty((steps, m, 4))
+    rec_est = np.full((steps, m, 4), np.nan)
+    rec_cov = np.full((steps, m, 4, 4), np.nan)
+    min_sep = np.inf
+    min_clear = np.inf
+    collisions = 0
+    iu = np.triu_indices(n, 1)
+
+    for k in range(steps):
+        samples = sense_ranges(
+            fleet.position,
+            targets.xy,
+            sc.sensing.r2_m,
+            sc.sensing.range_variance,
+            sc.sensing.samples_per_period,
+            rng,
+        )
+        frame = RangeFrame(samples=samples, drone_xy=fleet.position[:, :2].copy(), q=q)
+        if k == 0:
+            pipe.assign(fleet.position, frame, rng)
+        out = pipe.step(k * dt, dt, fleet.position, fleet.velocity, frame, obs_xy, obs_r)
+
+        rec_pos[k] = fleet.position
+        rec_target[k] = targets.state
+        est = pipe.estimator
+        live = est.initialised
+        rec_est[k, live] = est.eta[live]
+        rec_cov[k, live] = est.zeta[live]
+        lost = est.lost
+        rec_est[k, lost, :2] = est.hold_xy[lost]  # what the controller acts on
+        rec_est[k, lost, 2:] = 0.0
+
+        # Advance the world by one period; check separation along the drones' paths.
+        if sc.vehicle.model == "double_integrator":
+            path = double_integrator_step(fleet, out.u, dt, 1)
+        else:
+            path = velocity_lag_step(fleet, out.velocity_setpoint, dt, sc.vehicle.lag_s, SUBSTEPS)
+        path = np.concatenate([rec_pos[k][None], path])
+        if n > 1:
+            sep = np.linalg.norm(path[:, iu[0]] - path[:, iu[1]], axis=2)  # (S, pairs)
+            min_sep = min(min_sep, float(sep.min()))
+            collisions += int(np.any(sep < 2 * r_safe, axis=0).sum())
+        if len(obs_xy):
+            clear = np.linalg.norm(path[:, :, None, :2] - obs_xy[None, None], axis=3) - obs_r
+            min_clear = min(min_clear, float(clear.min()))
+            collisions += int(np.any(clear < r_safe, axis=0).sum())
+        targets.step(dt, rng)
+
+    err = np.linalg.norm(rec_est[:, :, :2] - rec_target[:, :, :2], axis=2)
+    pairs = pipe.pairs
+    as_err = np.full((steps, m), np.nan)
+    for j, (i, g) in enumerate(pairs):
+        if i >= 0 and g >= 0:
+            s = rec_target[:, j, :2]
+            as_err[:, j] = np.linalg.norm((rec_pos[:, i, :2] - s) + (rec_pos[:, g, :2] - s), axis=1)
+    nees = _nees(rec_est, rec_cov, rec_target)
+    a = pipe.last_assignment
+    assert a is not None
+    return SimResult(
+        scenario=sc,
+        seed=seed,
+        dt_s=dt,
+        time_s=np.arange(steps) * dt,
+        drone_pos=rec_pos,
+        target_state=rec_target,
+        estimate=rec_est,
+        covariance=rec_cov,
+        estimation_error_m=err,
+        as_error_m=as_err,
+        nees=nees,
+        min_separation_m=float(min_sep),
+        min_obstacle_clearance_m=float(min_clear),
+        collisions=collisions,
+        pairs=pairs,
+        cbaa_rounds=a.rounds,
+        cbaa_messages=a.messages,
+        cbaa_converged=a.converged,
+        uncovered=a.uncovered,
+        spares=a.spares,
+    )
+
+
+def _nees(est: np.ndarray, cov: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    ok = np.all(np.isfinite(est), axis=2)
+    e = np.where(ok[..., None], truth - est, 0.0)
+    c = np.where(ok[..., None, None], cov, np.eye(4))
+    sol = np.linalg.solve(c, e[..., None])[..., 0]
+    return np.where(ok, np.einsum("kmi,kmi->km", e, sol), np.nan)

@@ -1,0 +1,66 @@
+#!/usr/bin/env bash
+# One entry point that sets everything up on a fresh machine, then runs a job.
+#   ./run.sh demo [ARGS...]    the embedded demo (sim backend, drivers, executive, UI)
+#   ./run.sh test [PYTEST...]  lint + the whole test suite
+#   ./run.sh gs ARGS...        any groundstation subcommand, e.g. ./run.sh gs sim paper-sec5
+#   ./run.sh bench NAME        a benchmark script from bench/
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+cd "$here"
+venv="$here/.venv"
+py="${PYTHON:-python3}"
+
+setup_python() {
+    local stamp="$venv/.installed"
+    if [[ ! -x "$venv/bin/python" ]]; then
+        "$py" -m venv "$venv"
+    fi
+    if [[ ! -f "$stamp" || pyproject.toml -nt "$stamp" ]]; then
+        "$venv/bin/python" -m pip install --quiet --upgrade pip
+        "$venv/bin/python" -m pip install --quiet -e ".[test]"
+        # djitellopy pins opencv-python, which collides with opencv-python-headless.
+        "$venv/bin/python" -m pip install --quiet --no-deps "djitellopy==2.5.0"
+        touch "$stamp"
+    fi
+}
+
+setup_browser() {
+    # Debian's chromium for the Playwright UI tests (never `playwright install`).
+    if [[ ! -x /usr/bin/chromium ]]; then
+        if [[ $(id -u) -eq 0 ]]; then
+            apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+        else
+            echo "run.sh: /usr/bin/chromium missing; install Debian's chromium (UI tests will be skipped)" >&2
+        fi
+    fi
+}
+
+job="${1:-help}"
+shift || true
+case "$job" in
+    demo)
+        setup_python
+        exec "$venv/bin/groundstation" demo "$@"
+        ;;
+    test)
+        setup_python
+        setup_browser
+        "$venv/bin/ruff" check .
+        "$venv/bin/ruff" format --check .
+        exec "$venv/bin/python" -m pytest "$@"
+        ;;
+    gs)
+        setup_python
+        exec "$venv/bin/groundstation" "$@"
+        ;;
+    bench)
+        setup_python
+        name="${1:?usage: ./run.sh bench NAME}"
+        shift
+        exec "$venv/bin/python" "bench/$name.py" "$@"
+        ;;
+    *)
+        sed -n '2,7p' "$0"
+        exit 2
+        ;;
+esac

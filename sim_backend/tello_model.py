@@ -1,0 +1,394 @@
+"""A Tello-like vehicle model: pure state + `step(dt)`, no sockets, threads or clocks.
+
+Frames and conventions
+----------------------
+* World frame: metres, x east, y north, z up; z = 0 is the floor.
+* Yaw `yaw_deg` follows the Tello: degrees, positive *clockwise* seen from above, 0 = body
+  forward along world +y. The drone is assumed to have been powered on facing world +y, so the
+  model's yaw is also what the drone reports. Yaw changes only when the rc `d` stick is non-zero.
+* rc sticks (`rc a b c d`, integers in -100..100):
+  a -> body right (+x world at yaw 0), b -> body forward (+y world at yaw 0), c -> up (+z),
+  d -> yaw rate (clockwise positive). Stick -> speed: v = stick / stick_per_mps, saturated at
+  max_speed_mps (horizontal, per axis) / max_vz_mps; the velocity follows it with a first-order
+  lag of time constant `tau_s`.
+* State packet (`state_fields`) uses the SDK 2.0 keys and units: angles in deg, vgx/vgy/vgz in
+  dm/s, templ/temph in degC, tof/h in cm, bat in %, baro in m, time in s (motor-on time),
+  agx/agy/agz in 0.001 g. vgx/vgy/vgz are in the power-on frame, NED-like: vgx along the
+  power-on forward axis (world +y), vgy along power-on right (world +x), vgz down (-world z).
+  agx/agy/agz are the specific force in the yaw-rotated body frame (forward, right, down), so a
+  drone at rest reads agz ~ -1000.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+G = 9.80665
+STATE_KEYS: tuple[str, ...] = (
+    "mid", "x", "y", "z", "mpry", "pitch", "roll", "yaw", "vgx", "vgy", "vgz",
+    "templ", "temph", "tof", "h", "bat", "baro", "time", "agx", "agy", "agz",
+)  # fmt: skip
+
+
+class Phase(enum.Enum):
+    GROUNDED = "grounded"
+    TAKING_OFF = "taking_off"
+    FLYING = "flying"
+    LANDING = "landing"
+
+
+@dataclass(frozen=True, slots=True)
+class TelloModelParams:
+    """Model constants. Units are in the names."""
+
+    tau_s: float = 0.25  # velocity lag time constant
+    max_speed_mps: float = 1.0  # horizontal saturation, per axis
+    max_vz_mps: float = 1.0
+    stick_per_mps: float = 100.0  # rc units per m/s (horizontal)
+    stick_per_mps_z: float = 100.0
+    max_yaw_rate_dps: float = 100.0
+    stick_per_dps: float = 1.0
+    takeoff_height_m: float = 0.8
+    takeoff_duration_s: float = 2.0
+    land_speed_mps: float = 0.5
+    max_height_m: float = 10.0
+    auto_land_timeout_s: float = 15.0  # no command for this long while flying -> land
+    min_takeoff_battery_pct: float = 10.0
+    critical_battery_pct: float = 5.0  # lands by itself below this
+    drain_flying_pct_per_min: float = 1.5
+    drain_idle_pct_per_min: float = 0.2
+    temp_start_c: float = 45.0
+    temp_idle_c: float = 55.0  # slow first-order approach to these
+    temp_flying_c: float = 80.0
+    temp_tau_s: float = 600.0
+    baro_offset_m: float = 50.0  # barometric altitude of the floor
+    tof_offset_cm: int = 10  # the ToF sensor reads ~10 cm on the floor
+    tof_max_m: float = 8.0  # beyond this the drone reports 6553
+
+
+TOF_OUT_OF_RANGE_CM = 6553
+
+
+def _wrap_deg(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+class TelloModel:
+    """One Tello in the world frame. Not thread-safe: callers serialise access."""
+
+    def __init__(
+        self,
+        params: TelloModelParams | None = None,
+        position: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
+        battery_pct: float = 100.0,
+    ) -> None:
+        self.params = params or TelloModelParams()
+        self._p = np.array(position, dtype=float).reshape(3)
+        self._v = np.zeros(3)
+        self._a = np.zeros(3)  # last world acceleration, for ag*/pitch/roll
+        self._yaw = 0.0
+        self._phase = Phase.GROUNDED
+        self._rc = (0, 0, 0, 0)
+        self._battery = float(battery_pct)
+        self._temp = self.params.temp_start_c
+        self._since_cmd = 0.0
+        self._motor_time = 0.0
+        self._t = 0.0
+        self._emergency = False
+        self._takeoff_z0 = float(self._p[2])
+        self._takeoff_elapsed = 0.0
+        self._mission_pads = False
+
+    # ---- read-only state -------------------------------------------------------------------
+    @property
+    def position(self) -> np.ndarray:
+        """Ground-truth position (m, world), a copy."""
+        return self._p.copy()
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Ground-truth velocity (m/s, world), a copy."""
+        return self._v.copy()
+
+    @property
+    def yaw_deg(self) -> float:
+        return self._yaw
+
+    @property
+    def phase(self) -> Phase:
+        return self._phase
+
+    @property
+    def flying(self) -> bool:
+        """Motors on (taking off, flying or landing)."""
+        return self._phase is not Phase.GROUNDED
+
+    @property
+    def battery_pct(self) -> float:
+        return self._battery
+
+    @property
+    def battery_reported_pct(self) -> int:
+        return round(self._battery)
+
+    @property
+    def templ_c(self) -> int:
+        return math.floor(self._temp)
+
+    @property
+    def temph_c(self) -> int:
+        return self.templ_c + 2
+
+    @property
+    def time_since_command_s(self) -> float:
+        return self._since_cmd
+
+    @property
+    def motor_time_s(self) -> float:
+        return self._motor_time
+
+    @property
+    def t_s(self) -> float:
+        """Model time (s): sum of all dt passed to step()."""
+        return self._t
+
+    @property
+    def emergency_stopped(self) -> bool:
+        return self._emergency
+
+    @property
+    def rc_command(self) -> tuple[int, int, int, int]:
+        return self._rc
+
+    @property
+    def height_cm(self) -> int:
+        """Height above the takeoff point (cm), as the drone reports it."""
+        if not self.flying:
+            return 0
+        return round(float(self._p[2] - self._takeoff_z0) * 100.0)
+
+    @property
+    def tof_cm(self) -> int:
+        z = float(self._p[2])
+        if z > self.params.tof_max_m:
+            return TOF_OUT_OF_RANGE_CM
+        return round(z * 100.0) + self.params.tof_offset_cm
+
+    # ---- world / fault injection -------------------------------------------------------------
+    def set_ground_truth(
+        self,
+        position: np.ndarray | tuple[float, float, float] | None = None,
+        velocity: np.ndarray | tuple[float, float, float] | None = None,
+        yaw_deg: float | None = None,
+    ) -> None:
+        """Place the drone (m, m/s, deg); values left as None are kept."""
+        if position is not None:
+            p = np.array(position, dtype=float).reshape(3)
+            if not np.all(np.isfinite(p)):
+                raise ValueError("position must be finite")
+            self._p = p
+            if not self.flying:
+                self._takeoff_z0 = float(p[2])
+        if velocity is not None:
+            v = np.array(velocity, dtype=float).reshape(3)
+            if not np.all(np.isfinite(v)):
+                raise ValueError("velocity must be finite")
+            self._v = v
+        if yaw_deg is not None:
+            self._yaw = _wrap_deg(float(yaw_deg))
+
+    def set_battery(self, pct: float) -> None:
+        """Fault injection: set the battery level (%)."""
+        self._battery = float(np.clip(pct, 0.0, 100.0))
+
+    def set_temperature(self, templ_c: float) -> None:
+        self._temp = float(templ_c)
+
+    # ---- commands ------------------------------------------------------------------------------
+    def note_command(self) -> None:
+        """Any command received: resets the 15 s auto-land timer."""
+        self._since_cmd = 0.0
+
+    def takeoff(self) -> str | None:
+        """Start the automatic takeoff.
+
+        Returns None when the climb started (the drone answers when it ends: the `takeoff_done`
+        event of step()), "ok" if already up, or an "error ..." reply.
+        """
+        if self._phase is Phase.FLYING:
+            return "ok"
+        if self._phase is Phase.TAKING_OFF:
+            return None
+        if self._phase is Phase.LANDING:
+            return "error Landing"
+        if self.battery_reported_pct < self.params.min_takeoff_battery_pct:
+            return "error Not enough battery"
+        self._phase = Phase.TAKING_OFF
+        self._emergency = False
+        self._takeoff_z0 = max(float(self._p[2]), 0.0)
+        self._takeoff_elapsed = 0.0
+        self._rc = (0, 0, 0, 0)
+        return None
+
+    def land(self) -> str | None:
+        """Start landing. None: started (answer on `land_done`), or an "error ..." reply."""
+        if self._phase is Phase.GROUNDED:
+            return "error Not flying"
+        self._phase = Phase.LANDING
+        self._rc = (0, 0, 0, 0)
+        return None
+
+    def emergency(self) -> None:
+        """Motors off at once; the drone drops to the floor."""
+        self._phase = Phase.GROUNDED
+        self._emergency = True
+        self._p[2] = 0.0
+        self._v[:] = 0.0
+        self._a[:] = 0.0
+        self._rc = (0, 0, 0, 0)
+
+    def rc(self, a: int, b: int, c: int, d: int) -> None:
+        """Stick command (ints in -100..100). Ignored unless flying (after takeoff)."""
+        vals = (a, b, c, d)
+        if not all(isinstance(x, int) and -100 <= x <= 100 for x in vals):
+            raise ValueError(f"rc values must be ints in -100..100, got {vals}")
+        if self._phase is Phase.FLYING:
+            self._rc = vals
+
+    def stop(self) -> None:
+        """Hover: zero sticks."""
+        self._rc = (0, 0, 0, 0)
+
+    def set_mission_pads(self, enabled: bool) -> None:
+        self._mission_pads = bool(enabled)
+
+    # ---- dynamics ------------------------------------------------------------------------------
+    def _body_axes(self) -> tuple[np.ndarray, np.ndarray]:
+        psi = math.radians(self._yaw)
+        fwd = np.array([math.sin(psi), math.cos(psi), 0.0])
+        right = np.array([math.cos(psi), -math.sin(psi), 0.0])
+        return fwd, right
+
+    def _rc_velocity(self) -> tuple[np.ndarray, float]:
+        pr = self.params
+        a, b, c, d = self._rc
+        vr = float(np.clip(a / pr.stick_per_mps, -pr.max_speed_mps, pr.max_speed_mps))
+        vf = float(np.clip(b / pr.stick_per_mps, -pr.max_speed_mps, pr.max_speed_mps))
+        vz = float(np.clip(c / pr.stick_per_mps_z, -pr.max_vz_mps, pr.max_vz_mps))
+        rate = float(np.clip(d / pr.stick_per_dps, -pr.max_yaw_rate_dps, pr.max_yaw_rate_dps))
+        fwd, right = self._body_axes()
+        v = vr * right + vf * fwd
+        v[2] = vz
+        return v, rate
+
+    def _lag(self, v_cmd: np.ndarray, dt: float) -> None:
+        # Exact first-order response over dt (dt-independent).
+        tau = max(self.params.tau_s, 1e-6)
+        alpha = math.exp(-dt / tau)
+        v0 = self._v
+        self._p = self._p + v_cmd * dt + (v0 - v_cmd) * tau * (1.0 - alpha)
+        self._v = v_cmd + (v0 - v_cmd) * alpha
+
+    def step(self, dt: float) -> list[str]:
+        """Advance by dt seconds of model time. Returns events: `takeoff_done`, `land_done`,
+        `auto_land` (15 s without command) and `low_battery_land` (the last two start a landing).
+        """
+        if not (dt >= 0.0 and math.isfinite(dt)):
+            raise ValueError(f"dt must be finite and >= 0, got {dt}")
+        events: list[str] = []
+        if dt == 0.0:
+            return events
+        pr = self.params
+        v_before = self._v.copy()
+        self._t += dt
+        self._since_cmd += dt
+        if self._phase is Phase.TAKING_OFF:
+            self._takeoff_elapsed += dt
+            u = min(self._takeoff_elapsed / max(pr.takeoff_duration_s, 1e-6), 1.0)
+            z = self._takeoff_z0 + pr.takeoff_height_m * (3 * u * u - 2 * u**3)
+            self._lag(np.zeros(3), dt)  # horizontal drift dies out
+            self._v[2] = pr.takeoff_height_m * 6 * u * (1 - u) / max(pr.takeoff_duration_s, 1e-6)
+            self._p[2] = z
+            if u >= 1.0:
+                self._phase = Phase.FLYING
+                self._v[2] = 0.0
+                self._since_cmd = 0.0  # the timer runs from the end of the command
+                events.append("takeoff_done")
+        elif self._phase is Phase.FLYING:
+            v_cmd, rate = self._rc_velocity()
+            self._lag(v_cmd, dt)
+            if rate != 0.0:
+                self._yaw = _wrap_deg(self._yaw + rate * dt)
+            if self._since_cmd >= pr.auto_land_timeout_s:
+                self._phase = Phase.LANDING
+                self._rc = (0, 0, 0, 0)
+                events.append("auto_land")
+            elif self.battery_reported_pct < pr.critical_battery_pct:
+                self._phase = Phase.LANDING
+                self._rc = (0, 0, 0, 0)
+                events.append("low_battery_land")
+        elif self._phase is Phase.LANDING:
+            self._lag(np.array([0.0, 0.0, -pr.land_speed_mps]), dt)
+            if self._p[2] <= 0.0:
+                self._p[2] = 0.0
+                self._v[:] = 0.0
+                self._phase = Phase.GROUNDED
+                events.append("land_done")
+        else:
+            self._v[:] = 0.0
+        # Floor and ceiling.
+        if self._p[2] < 0.0:
+            self._p[2] = 0.0
+            self._v[2] = max(self._v[2], 0.0)
+        if self._p[2] > pr.max_height_m:
+            self._p[2] = pr.max_height_m
+            self._v[2] = min(self._v[2], 0.0)
+        self._a = (self._v - v_before) / dt
+        # Battery, motor time, temperature.
+        if self.flying or "land_done" in events:
+            self._motor_time += dt
+            drain = pr.drain_flying_pct_per_min
+        else:
+            drain = pr.drain_idle_pct_per_min
+        self._battery = max(0.0, self._battery - drain * dt / 60.0)
+        target = pr.temp_flying_c if self.flying else pr.temp_idle_c
+        self._temp += (target - self._temp) * (1.0 - math.exp(-dt / max(pr.temp_tau_s, 1e-6)))
+        return events
+
+    # ---- telemetry -----------------------------------------------------------------------------
+    def state_fields(self) -> dict[str, int | float | str]:
+        """The SDK 2.0 state packet fields, in SDK order and units (see module docstring)."""
+        fwd, right = self._body_axes()
+        f = self._a + np.array([0.0, 0.0, G])  # specific force, world
+        f_fwd, f_right, f_up = float(f @ fwd), float(f @ right), float(f[2])
+        pitch = -math.degrees(math.atan2(f_fwd, f_up)) if self.flying else 0.0
+        roll = math.degrees(math.atan2(f_right, f_up)) if self.flying else 0.0
+        pad = -1 if self._mission_pads else -2
+        pad_xyz = -100 if self._mission_pads else -200
+        return {
+            "mid": pad,
+            "x": pad_xyz,
+            "y": pad_xyz,
+            "z": pad_xyz,
+            "mpry": "0,0,0",
+            "pitch": round(pitch),
+            "roll": round(roll),
+            "yaw": round(self._yaw),
+            "vgx": round(float(self._v[1]) * 10.0),
+            "vgy": round(float(self._v[0]) * 10.0),
+            "vgz": round(-float(self._v[2]) * 10.0),
+            "templ": self.templ_c,
+            "temph": self.temph_c,
+            "tof": self.tof_cm,
+            "h": self.height_cm,
+            "bat": self.battery_reported_pct,
+            "baro": round(self.params.baro_offset_m + float(self._p[2]), 2),
+            "time": int(self._motor_time),
+            "agx": round(f_fwd / G * 1000.0, 2),
+            "agy": round(f_right / G * 1000.0, 2),
+            "agz": round(-f_up / G * 1000.0, 2),
+        }

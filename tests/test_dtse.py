@@ -1,0 +1,160 @@
+"""DTSE (paper eq. 5-9) and the fused estimator."""
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.stats import chi2
+
+from groundstation.algorithms.dtse import (
+    DtseParams,
+    RangeFrame,
+    TargetEstimator,
+    pair_output,
+    predict,
+    update_scalar,
+    update_stacked,
+)
+from groundstation.errors import ConfigError
+from sim_backend.world import TargetField, sense_ranges
+
+
+def run_ideal_pair(seed, steps=300, dt=0.8, q=0.005, f=10, mode="dtse", extra=0, nu=1 / 24):
+    """Drones placed exactly at s +- P(k) (plus `extra` watchers), paper target model eq. 3."""
+    rng = np.random.default_rng(seed)
+    targets = TargetField(np.zeros((1, 4)), accel_variance=0.05)
+    est = TargetEstimator(1, DtseParams(0.05, mode=mode))
+    errors, nees = [], []
+    for k in range(steps):
+        s = targets.xy[0]
+        shape = 0.5 * np.array([np.sin(nu * np.pi * k), np.cos(nu * np.pi * k)])
+        ring = [s + 1.5 * np.array([np.cos(a), np.sin(a)]) for a in np.linspace(0, 6, extra)]
+        pos = np.array([[*x, 2.0] for x in [s + shape, s - shape, *ring]])
+        samples = sense_ranges(pos, targets.xy, 100.0, q, f, rng)
+        est.step(dt, RangeFrame(samples, pos[:, :2], np.full(len(pos), q)), np.array([[0, 1]]))
+        e = targets.state[0] - est.eta[0]
+        errors.append(np.linalg.norm(e[:2]))
+        nees.append(e @ np.linalg.solve(est.zeta[0], e))
+        targets.step(dt, rng)
+    return np.array(errors), np.array(nees)
+
+
+def test_eq7_variance_matches_the_averaged_output_noise():
+    # Monte Carlo: theta from f averaged squared samples has variance Upsilon_hat / f.
+    rng = np.random.default_rng(7)
+    q, f, trials = 0.005, 10, 20_000
+    xi, xg, s = np.array([1.0, 0.5]), np.array([-0.4, -0.2]), np.array([0.2, 0.1])
+    di, dg = np.linalg.norm(xi - s), np.linalg.norm(xg - s)
+    si = di + rng.normal(0, np.sqrt(q), (trials, f))
+    sg = dg + rng.normal(0, np.sqrt(q), (trials, f))
+    msi, msg = np.mean(si**2, axis=1), np.mean(sg**2, axis=1)
+    theta, c, ups = pair_output(
+        msi, msg, np.tile(xi, (trials, 1)), np.tile(xg, (trials, 1)), q, q, f
+    )
+    assert np.var(theta) == pytest.approx(np.mean(ups), rel=0.05)
+    # Eq. 5: the mean of theta is C eta + (q_i - q_g) = C eta here.
+    assert np.mean(theta) == pytest.approx(c[0, :2] @ s, abs=3 * np.std(theta) / np.sqrt(trials))
+    _, _, ups_paper = pair_output(
+        msi, msg, np.tile(xi, (trials, 1)), np.tile(xg, (trials, 1)), q, q, f, "paper"
+    )
+    assert np.mean(ups_paper) == pytest.approx(f * np.mean(ups), rel=1e-9)
+
+
+def test_nees_within_its_95_percent_band_over_seeds():
+    seeds = 20
+    runs = np.array([run_ideal_pair(seed)[1] for seed in range(seeds)])  # (R, K)
+    steady = runs[:, runs.shape[1] // 2 :]
+    per_step = steady.mean(axis=0)  # average over runs, each ~ chi2(4 R) / R
+    lo, hi = chi2.ppf([0.025, 0.975], 4 * seeds) / seeds
+    assert lo <= per_step.mean() <= hi
+    assert np.mean((per_step >= lo) & (per_step <= hi)) >= 0.85
+
+
+def test_fused_rows_cut_the_error_when_more_drones_see_the_target():
+    pair = np.mean([run_ideal_pair(s, steps=200)[0][100:].mean() for s in range(4)])
+    fused = np.mean(
+        [run_ideal_pair(s, steps=200, mode="fused", extra=4)[0][100:].mean() for s in range(4)]
+    )
+    assert fused < 0.2 * pair
+
+
+def test_fused_with_only_the_pair_equals_the_paper_dtse():
+    for seed in range(3):
+        e_dtse, _ = run_ideal_pair(seed, steps=60)
+        e_fused, _ = run_ideal_pair(seed, steps=60, mode="fused")
+        np.testing.assert_allclose(e_fused, e_dtse, rtol=1e-6, atol=1e-9)
+
+
+@given(
+    st.integers(min_value=0, max_value=2**32 - 1),
+    st.floats(min_value=0.01, max_value=2.0),
+    st.integers(min_value=1, max_value=6),
+)
+def test_covariances_stay_symmetric_positive_definite(seed, dt, rows):
+    rng = np.random.default_rng(seed)
+    m = 3
+    eta = rng.normal(0, 2, (m, 4))
+    a = rng.normal(0, 1, (m, 4, 4))
+    zeta = a @ np.swapaxes(a, 1, 2) + 1e-3 * np.eye(4)
+    for _ in range(20):
+        eta, zeta = predict(eta, zeta, dt, 0.05)
+        c = np.concatenate([rng.normal(0, 3, (m, 2)), np.zeros((m, 2))], axis=1)
+        eta, zeta = update_scalar(
+            eta, zeta, c, rng.normal(0, 1, m), np.zeros(m), rng.uniform(1e-6, 1, m)
+        )
+        cs = np.concatenate([rng.normal(0, 3, (m, rows, 2)), np.zeros((m, rows, 2))], axis=2)
+        eta, zeta = update_stacked(
+            eta,
+            zeta,
+            cs,
+            rng.normal(0, 1, (m, rows)),
+            rng.uniform(1e-6, 1, (m, rows)),
+            rng.uniform(1e-6, 1, m),
+        )
+        assert np.all(np.isfinite(eta))
+        np.testing.assert_allclose(zeta, np.swapaxes(zeta, 1, 2), atol=1e-9)
+        assert np.all(np.linalg.eigvalsh(zeta) > 0)
+
+
+def test_initialisation_and_pair_change_keep_the_track():
+    q = 0.0
+    est = TargetEstimator(1, DtseParams(0.05))
+    s = np.array([[1.0, 2.0]])
+    drones = np.array([[0.0, 2.5], [2.0, 2.5], [1.0, 0.0]])
+    frame = RangeFrame(
+        sense_ranges(drones, s, 10, q, 1, np.random.default_rng(0)), drones[:, :2], np.zeros(3)
+    )
+    est.step(0.1, frame, np.array([[0, 1]]))
+    assert est.initialised[0]
+    # Foot of the perpendicular on the baseline y = 2.5; the std across it covers the 0.5 m offset.
+    np.testing.assert_allclose(est.eta[0, :2], [1.0, 2.5], atol=1e-9)
+    assert np.sqrt(est.zeta[0, 1, 1]) >= 0.5
+    # A new pair (0, 2) with a different baseline resolves the ambiguity.
+    for _ in range(5):
+        est.step(0.1, frame, np.array([[0, 2]]))
+    assert np.linalg.norm(est.eta[0, :2] - s[0]) < 0.3 * 0.5  # from the 0.5 m ambiguity
+
+
+def test_lost_track_holds_last_position_and_reinitialises():
+    est = TargetEstimator(1, DtseParams(0.05, lost_after_s=1.0))
+    drones = np.array([[0.0, 0.0, 2.0], [2.0, 0.0, 2.0]])
+    seen = RangeFrame(np.array([[[1.5]], [[1.5]]]), drones[:, :2], np.zeros(2))
+    unseen = RangeFrame(np.full((2, 1, 1), np.nan), drones[:, :2], np.zeros(2))
+    est.step(0.1, seen, np.array([[0, 1]]))
+    hold = est.hold_xy[0].copy()
+    for _ in range(11):
+        est.step(0.1, unseen, np.array([[0, 1]]))
+    assert est.lost[0] and not est.tracked[0]
+    np.testing.assert_allclose(est.hold_xy[0], hold)
+    est.step(0.1, seen, np.array([[0, 1]]))
+    assert est.tracked[0]
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [({"accel_variance": 0}, "accel_variance"), ({"accel_variance": 1, "mode": "ekf"}, "mode")],
+)
+def test_bad_parameters_name_the_field(kwargs, field):
+    with pytest.raises(ConfigError) as err:
+        DtseParams(**kwargs)
+    assert err.value.field == field

@@ -1,0 +1,137 @@
+"""AS encirclement controller (eq. 14-17), the vehicle adapter and the separation filter."""
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from groundstation.algorithms.encirclement import (
+    EncirclementParams,
+    VehicleLimits,
+    acceleration_law,
+    preset_shape,
+    velocity_setpoint,
+)
+from groundstation.algorithms.safety import separation_filter
+
+PARAMS = EncirclementParams(horizon_s=0.8)
+
+
+def test_attraction_alone_is_dead_beat_onto_the_preset_shape():
+    # Eq. 14 on eq. 1 with exact estimates: x+ = s + t nu +- P, so eq. 15 gives zero AS error.
+    pos = np.array([[3.0, -1.0, 2.0], [-2.0, 4.0, 2.0]])
+    vel = np.array([[0.3, 0.1, 0.0], [-0.2, 0.5, 0.0]])
+    s, nu = np.array([[0.5, 0.5]]), np.array([[0.2, -0.1]])
+    f = acceleration_law(
+        4.0, pos, vel, np.array([0, 0]), np.array([1.0, -1.0]), s, nu, np.array([True]),
+        np.zeros((0, 2)), np.zeros(0), EncirclementParams(horizon_s=0.8, r_safe_m=0.01),
+    )  # fmt: skip
+    t = 0.8
+    nxt = pos + t * vel + 0.5 * t * t * f.u
+    s_next = s[0] + t * nu[0]
+    shape = preset_shape(4.0, PARAMS)
+    np.testing.assert_allclose(nxt[0, :2], s_next + shape, atol=1e-12)
+    np.testing.assert_allclose(nxt[1, :2], s_next - shape, atol=1e-12)
+    assert np.linalg.norm((nxt[0, :2] - s_next) + (nxt[1, :2] - s_next)) < 1e-12
+    np.testing.assert_allclose(nxt[:, 2], 2.0, atol=1e-12)
+
+
+def test_preset_shape_is_continuous_in_time():
+    # P(k t_orbit) equals eq. 4's rho [sin(nu k pi), cos(nu k pi)] for every k.
+    for k in range(0, 50, 7):
+        expected = 0.5 * np.array([np.sin(k * np.pi / 24), np.cos(k * np.pi / 24)])
+        np.testing.assert_allclose(preset_shape(k * 0.8, PARAMS), expected, atol=1e-12)
+
+
+def test_repulsion_opposing_attraction_is_not_capped():
+    # Obstacle between the drone and its target: repulsion points away from the target.
+    p = EncirclementParams(horizon_s=0.8, eps_cap=0.001)
+    pos = np.array([[0.0, 0.0, 2.0]])
+    f = acceleration_law(
+        0.0, pos, np.zeros((1, 3)), np.array([0]), np.array([1.0]), np.array([[3.0, 0.0]]),
+        np.zeros((1, 2)), np.array([True]), np.array([[0.25, 0.0]]), np.zeros(1), p,
+    )  # fmt: skip
+    assert f.repulsive[0, 0] < 0 and not f.repulsive_capped[0]
+    assert np.linalg.norm(f.repulsive[0]) > p.eps_cap
+    # Obstacle behind the drone: repulsion would push it into the target, so it is capped.
+    f = acceleration_law(
+        0.0, pos, np.zeros((1, 3)), np.array([0]), np.array([1.0]), np.array([[3.0, 0.0]]),
+        np.zeros((1, 2)), np.array([True]), np.array([[-0.25, 0.0]]), np.zeros(1), p,
+    )  # fmt: skip
+    assert f.repulsive_capped[0]
+    assert np.linalg.norm(f.repulsive[0]) <= p.eps_cap + 1e-12
+
+
+layouts = st.integers(min_value=0, max_value=2**32 - 1)
+
+
+@given(layouts, st.floats(min_value=0.05, max_value=3.0))
+def test_forces_are_finite_and_capped_forces_within_eps(seed, eps):
+    rng = np.random.default_rng(seed)
+    n, m, o = 8, 3, 5
+    pos = np.concatenate([rng.uniform(-2, 2, (n, 2)), np.full((n, 1), 2.0)], axis=1)
+    vel = rng.normal(0, 1, (n, 3))
+    p = EncirclementParams(horizon_s=float(rng.uniform(0.05, 1.0)), eps_cap=eps)
+    f = acceleration_law(
+        float(rng.uniform(0, 100)), pos, vel, rng.integers(-1, m, n), rng.choice([-1.0, 1.0], n),
+        rng.uniform(-2, 2, (m, 2)), rng.normal(0, 0.5, (m, 2)), rng.random(m) < 0.8,
+        rng.uniform(-2, 2, (o, 2)), rng.uniform(0, 0.3, o), p,
+    )  # fmt: skip
+    for arr in (f.attractive, f.interaction, f.repulsive, f.u):
+        assert np.all(np.isfinite(arr))
+    assert np.all(np.linalg.norm(f.interaction[f.interaction_capped], axis=1) <= eps + 1e-9)
+    assert np.all(np.linalg.norm(f.repulsive[f.repulsive_capped], axis=1) <= eps + 1e-9)
+
+
+@given(layouts)
+def test_velocity_setpoint_never_exceeds_the_limits(seed):
+    rng = np.random.default_rng(seed)
+    n = 6
+    limits = VehicleLimits(
+        max_speed_mps=float(rng.uniform(0.1, 3)), max_accel_mps2=float(rng.uniform(0.1, 5)),
+        max_climb_mps=float(rng.uniform(0.1, 1)),
+    )  # fmt: skip
+    u = rng.normal(0, 50, (n, 3))
+    u[rng.random((n, 3)) < 0.05] = np.nan
+    prev = rng.normal(0, 2, (n, 3))
+    dt = float(rng.uniform(0.01, 0.5))
+    out = velocity_setpoint(u, rng.normal(0, 1, (n, 3)), prev, 0.6, dt, limits)
+    assert np.all(np.isfinite(out))
+    assert np.all(np.linalg.norm(out[:, :2], axis=1) <= limits.max_speed_mps + 1e-9)
+    assert np.all(np.abs(out[:, 2]) <= limits.max_climb_mps + 1e-9)
+    # Rows whose previous setpoint was inside the envelope change by at most a_max dt.
+    inside = (np.linalg.norm(prev[:, :2], axis=1) <= limits.max_speed_mps) & (
+        np.abs(prev[:, 2]) <= limits.max_climb_mps
+    )
+    finite = np.all(np.isfinite(u), axis=1)
+    step = np.linalg.norm(out - prev, axis=1)
+    assert np.all(step[inside & finite] <= limits.max_accel_mps2 * dt + 1e-9)
+    assert np.all(out[~finite] == 0.0) or not (~finite).any()
+
+
+@given(layouts, st.sampled_from(["velocity", "double_integrator"]))
+def test_separation_filter_keeps_predicted_paths_apart(seed, model):
+    rng = np.random.default_rng(seed)
+    n, d_min, t = 6, 0.45, 0.8
+    # Start separated by at least d_min, drones heading anywhere.
+    pos = np.zeros((n, 3))
+    k = 0
+    while k < n:
+        cand = rng.uniform(-1.5, 1.5, 2)
+        if k == 0 or np.min(np.linalg.norm(pos[:k, :2] - cand, axis=1)) >= d_min:
+            pos[k, :2] = cand
+            k += 1
+    vel = rng.normal(0, 0.5, (n, 3)) if model == "double_integrator" else np.zeros((n, 3))
+    want = rng.normal(0, 1.0, (n, 3))
+    out, report = separation_filter(
+        pos, vel, want, t, d_min, np.zeros((0, 2)), np.zeros(0), 0.25, model=model,
+        substeps=1 if model == "double_integrator" else 4, iterations=200,
+    )  # fmt: skip
+    if model == "velocity":
+        ends = [pos[:, :2] + s * out[:, :2] for s in np.linspace(t / 4, t, 4)]
+    else:
+        ends = [pos[:, :2] + t * out[:, :2]]
+    assert report.unresolved_pairs == 0
+    for e in ends:
+        dist = np.linalg.norm(e[:, None] - e[None], axis=2) + np.eye(n) * 9
+        assert dist.min() >= d_min - 1e-6
+    assert np.all(np.isfinite(out))

@@ -1,0 +1,108 @@
+"""Closed-loop scenario checks against the paper's claims (groundstation sim)."""
+
+import numpy as np
+import pytest
+
+from groundstation.errors import ConfigError
+from groundstation.scenario import builtin_names, load_scenario, parse_scenario
+from groundstation.sim import run_scenario
+
+
+def test_required_scenarios_exist():
+    assert {"paper-sec5", "paper-sec5-obstacles", "paper-nine-targets", "paper-experiment"} <= set(
+        builtin_names()
+    )
+
+
+def test_paper_sec5_has_the_papers_set_up():
+    sc = load_scenario("paper-sec5")
+    assert [d.position for d in sc.drones] == [[x, 2.0, 2.0] for x in (1.5, 2, 2.5, 3, 3.5, 4)]
+    assert [t.position for t in sc.targets] == [[-2, 2.5], [2, 1], [3, 2.5]]
+    assert sc.dt_s == 0.8 and sc.target_model.accel_variance == 0.05
+    assert sc.sensing.range_variance == 0.005
+    c = sc.controller
+    assert (c.gamma1, c.gamma2, c.r_safe_m, c.delta_r_m, c.rho_m) == (0.05, 0.005, 0.2, 0.1, 0.5)
+    assert c.nu_bar == pytest.approx(1 / 24) and c.altitude_m == 2.0
+    # Continuous-time orbit: one turn every 2 / nu_bar samples of 0.8 s.
+    assert 2 * np.pi / sc.encirclement_params().omega_rad_s == pytest.approx(38.4)
+
+
+def test_nine_targets_have_eighteen_drones_all_paired():
+    sc = load_scenario("paper-nine-targets")
+    assert (len(sc.drones), len(sc.targets)) == (18, 9)
+    r = run_scenario(sc, seed=0, steps=5)
+    assert r.cbaa_converged and r.uncovered == [] and r.spares == []
+
+
+def test_obstacles_scenario_has_no_collisions_over_20_seeds():
+    sc = load_scenario("paper-sec5-obstacles")
+    r_safe = sc.controller.r_safe_m
+    for seed in range(20):
+        r = run_scenario(sc, seed=seed)
+        assert r.collisions == 0, seed
+        assert r.min_separation_m >= 2 * r_safe, seed
+        assert r.min_obstacle_clearance_m >= r_safe, seed
+
+
+def test_experiment_as_error_p95_below_half_a_metre():
+    sc = load_scenario("paper-experiment")
+    steady = []
+    for seed in range(8):
+        r = run_scenario(sc, seed=seed)
+        steady.append(r.as_error_m[r.as_error_m.shape[0] // 2 :].ravel())
+        assert r.collisions == 0
+    assert np.percentile(np.concatenate(steady), 95) < 0.5
+
+
+def test_fused_estimator_beats_the_paper_dtse_by_30_percent():
+    errors = {}
+    for mode in ("dtse", "fused"):
+        sc = load_scenario("paper-sec5", [f'estimator.mode="{mode}"'])
+        errors[mode] = np.mean(
+            [np.nanmean(r.estimation_error_m[r.estimation_error_m.shape[0] // 2 :])
+             for r in (run_scenario(sc, seed=s) for s in range(8))]
+        )  # fmt: skip
+    assert errors["fused"] <= 0.7 * errors["dtse"]
+
+
+def test_same_seed_same_result():
+    sc = load_scenario("paper-sec5")
+    a, b = run_scenario(sc, seed=3, steps=40), run_scenario(sc, seed=3, steps=40)
+    np.testing.assert_array_equal(a.drone_pos, b.drone_pos)
+
+
+BASE = """
+name = "mini"
+dt_s = 0.5
+drones = [{ id = "a", position = [0.0, 0.0, 2.0] }, { id = "b", position = [1.0, 0.0, 2.0] }]
+targets = [{ id = "t", position = [0.5, 1.0] }]
+"""
+
+
+@pytest.mark.parametrize(
+    "extra, field",
+    [
+        ("[sensing]\nr2_m = -1.0\n", "sensing.r2_m"),
+        ("[sensing]\nr2 = 3.0\n", "sensing.r2"),
+        ("[controller]\nrho_m = nan\n", "controller.rho_m"),
+        ("[controller]\neps_cap = inf\n", "controller.eps_cap"),
+        ('[estimator]\nmode = "ekf"\n', "estimator.mode"),
+    ],
+)
+def test_bad_fields_are_named(extra, field):
+    with pytest.raises(ConfigError) as err:
+        parse_scenario(BASE + extra)
+    assert err.value.field == field
+
+
+def test_nan_position_and_too_few_drones_are_named():
+    with pytest.raises(ConfigError) as err:
+        parse_scenario(BASE.replace("[1.0, 0.0, 2.0]", "[nan, 0.0, 2.0]"))
+    assert err.value.field == "drones[1].position[0]"
+    one = BASE.replace(', { id = "b", position = [1.0, 0.0, 2.0] }', "")
+    with pytest.raises(ConfigError) as err:
+        parse_scenario(one)
+    assert err.value.field == "drones"
+    with pytest.raises(ConfigError) as err:
+        load_scenario("no-such-scenario")
+    assert err.value.field == "scenario"
