@@ -56,6 +56,8 @@ __all__ = [
     "pose",
     "range_scan",
     "setpoint",
+    "sim_mocap",
+    "sim_truth",
     "telemetry",
 ]
 
@@ -110,6 +112,17 @@ def range_scan(fleet: str, drone: str) -> str:
 def exec_state(fleet: str) -> str:
     """``gs/<fleet>/exec/state`` (ExecutiveState)."""
     return f"{_root(fleet)}/exec/state"
+
+
+def sim_mocap(fleet: str) -> str:
+    """``gs/<fleet>/sim/mocap`` (MocapFrame): the sim backend's stand-in for a mocap system."""
+    return f"{_root(fleet)}/sim/mocap"
+
+
+def sim_truth(fleet: str) -> str:
+    """``gs/<fleet>/sim/truth`` (MocapFrame): ground truth of the simulated world, for tests and
+    reports only; never read by the flight path."""
+    return f"{_root(fleet)}/sim/truth"
 
 
 def operator_command(fleet: str) -> str:

@@ -331,6 +331,16 @@ class DroneTelemetry(Message, frozen=True, kw_only=True, tag="telemetry"):
     flying: bool = False
     """True between a successful takeoff and landing."""
     link_state: LinkState = "ok"
+    setpoint_age_s: NonNeg | None = None
+    """Age of the newest setpoint the driver holds for this drone, s (None: none yet)."""
+    rc_rate_hz: NonNeg = 0.0
+    """Rate at which rc datagrams left for this drone over the last second, Hz."""
+    latency_ms_p50: NonNeg | None = None
+    """Mocap sample -> rc datagram leaving the driver, median over the recent window, ms."""
+    latency_ms_p99: NonNeg | None = None
+    """Same, 99th percentile, ms."""
+    failsafe: Text = ""
+    """Active failsafe step of the driver ("" none, "hover", "land", "emergency")."""
     """``ok``, ``stale`` (state packets late) or ``lost``."""
     counters: LinkCounters = LinkCounters()
 
@@ -406,6 +416,22 @@ class RangeScan(Message, frozen=True, kw_only=True, tag="range_scan"):
     """Mocap frame time the scan was computed from, s since the Unix epoch."""
 
 
+class DroneStatus(msgspec.Struct, frozen=True, kw_only=True):
+    """The executive's view of one drone."""
+
+    drone: Id
+    position: Vec3 | None = None
+    """Mocap position, world ENU m (None: no fresh pose)."""
+    target: Id | None = None
+    """Target the drone encircles (None: spare or unassigned)."""
+    role: Annotated[int, msgspec.Meta(ge=-1, le=1)] = 0
+    """+1: goes to s + P, -1: goes to s - P (paper Assumption 5), 0: none."""
+    setpoint: Vec3 | None = None
+    """Last velocity setpoint sent, world m/s."""
+    status: Text = ""
+    """What the drone is doing: "grounded", "flying", "landing", "lost", "failsafe: ..."."""
+
+
 class ExecutiveState(Message, frozen=True, kw_only=True, tag="exec_state"):
     """The executive's mission state, published every loop (or at a lower rate)."""
 
@@ -422,6 +448,62 @@ class ExecutiveState(Message, frozen=True, kw_only=True, tag="exec_state"):
     """99th percentile of the loop period, ms."""
     warnings: Annotated[list[Text], msgspec.Meta(max_length=MAX_WARNINGS)] = []
     """Current warnings, newest last."""
+    elapsed_s: NonNeg = 0.0
+    """Time since the mission started, s."""
+    drones: Annotated[list[DroneStatus], msgspec.Meta(max_length=MAX_LIST)] = []
+    """Per-drone view (positions, assignment, setpoints, status)."""
+    obstacles: Annotated[list[Obstacle], msgspec.Meta(max_length=MAX_LIST)] = []
+    """Known static obstacles (pillars: centre and radius)."""
+    preset_radius_m: NonNeg = 0.0
+    """rho of the preset encirclement shape, m (for drawing the circles)."""
+    safety_radius_m: NonNeg = 0.0
+    """r~, the drones' safety radius, m."""
+    latency_ms_p50: NonNeg | None = None
+    """Mocap sample -> rc leaving the driver, median over drones' recent windows, ms."""
+    latency_ms_p99: NonNeg | None = None
+    """Same, worst drone's 99th percentile, ms."""
+
+
+class BodyState(msgspec.Struct, frozen=True, kw_only=True):
+    """One rigid body in a motion-capture frame."""
+
+    name: Id
+    position: Vec3
+    """World ENU m."""
+    orientation: Quaternion | None = None
+    occluded: bool = False
+
+
+class MocapFrame(Message, frozen=True, kw_only=True, tag="mocap_frame"):
+    """One frame of a motion-capture system: what the sim backend publishes in the dry run in
+    place of Vicon, read by the range adapter behind its pose-source interface."""
+
+    frame: Count
+    """Frame number of the source."""
+    bodies: Annotated[list[BodyState], msgspec.Meta(max_length=MAX_LIST)] = []
+
+
+class SimDrone(msgspec.Struct, frozen=True, kw_only=True):
+    """Ground truth of one simulated Tello."""
+
+    drone: Id
+    position: Vec3
+    velocity: Vec3
+    phase: Text
+    """The fake Tello's flight phase: "grounded", "taking_off", "flying", "landing"."""
+    battery_pct: NonNeg
+    emergency_stopped: bool = False
+    commands_applied: Count = 0
+    """SDK commands the fake drone has applied (rc excluded)."""
+
+
+class SimTruth(Message, frozen=True, kw_only=True, tag="sim_truth"):
+    """The simulated world as it is (dry run only): for tests, reports and the UI's truth
+    markers; never read by the flight path."""
+
+    frame: Count
+    drones: Annotated[list[SimDrone], msgspec.Meta(max_length=MAX_LIST)] = []
+    targets: Annotated[list[BodyState], msgspec.Meta(max_length=MAX_LIST)] = []
 
 
 class OperatorCommand(Message, frozen=True, kw_only=True, tag="operator_command"):
@@ -444,6 +526,8 @@ class OperatorAck(Message, frozen=True, kw_only=True, tag="operator_ack"):
 
 
 ANY_MESSAGE_TYPES: Final = (
+    MocapFrame,
+    SimTruth,
     DroneTelemetry,
     VelocitySetpoint,
     DroneCommand,
@@ -457,7 +541,9 @@ ANY_MESSAGE_TYPES: Final = (
 """Every concrete message type."""
 
 AnyMessage = (
-    DroneTelemetry
+    MocapFrame
+    | SimTruth
+    | DroneTelemetry
     | VelocitySetpoint
     | DroneCommand
     | CommandAck

@@ -40,12 +40,22 @@ class DroneSpec(_Strict):
     id: Ident
     position: Vec3  # m, world frame; z is the start height (0 = on the ground)
     address: str | None = None  # Tello IP (missions); fake Tellos get loopback addresses
+    body: Ident | None = None  # mocap rigid-body name (default: the id)
+
+    @property
+    def body_name(self) -> str:
+        return self.body or self.id
 
 
 class TargetSpec(_Strict):
     id: Ident
     position: Vec2  # m
     velocity: Vec2 = msgspec.field(default_factory=lambda: [0.0, 0.0])  # m/s
+    body: Ident | None = None  # mocap rigid-body name (default: the id)
+
+    @property
+    def body_name(self) -> str:
+        return self.body or self.id
 
 
 class ObstacleSpec(_Strict):
@@ -106,6 +116,32 @@ class VehicleSpec(_Strict):
     lag_s: Positive = 0.25  # tello only: first-order velocity response
 
 
+class MissionSpec(_Strict):
+    """How the live system runs (demo, dryrun, run); ignored by the batch sim."""
+
+    fleet: Ident = "gs"  # key-expression prefix gs/<fleet>/...
+    rate_hz: Annotated[float, msgspec.Meta(gt=0, le=200)] = 20.0  # executive loop
+    mocap_rate_hz: Annotated[float, msgspec.Meta(gt=0, le=500)] = 50.0  # poses and ranges out
+    duration_s: Positive = 60.0  # encirclement time of a headless demo before landing
+    takeoff_timeout_s: Positive = 15.0
+    connect_timeout_s: Positive = 10.0
+
+
+class MocapSpec(_Strict):
+    """Where poses come from: "sim" (the sim backend) or a motioncapture system."""
+
+    system: Literal["sim", "vicon", "optitrack", "qualisys", "vrpn", "mock"] = "sim"
+    hostname: str = ""
+
+
+class BusSpec(_Strict):
+    """Zenoh: embedded loopback peers (default) or clients of a router."""
+
+    mode: Literal["peer", "client"] = "peer"
+    connect: list[str] = msgspec.field(default_factory=list)  # e.g. ["tcp/10.0.0.5:7447"]
+    hub_port: Annotated[int, msgspec.Meta(ge=0, le=65535)] = 7447  # peer mode: launcher's port
+
+
 class Scenario(_Strict, kw_only=True):
     name: Ident
     description: str = ""
@@ -120,6 +156,9 @@ class Scenario(_Strict, kw_only=True):
     estimator: EstimatorSpec = msgspec.field(default_factory=EstimatorSpec)
     controller: ControllerSpec = msgspec.field(default_factory=ControllerSpec)
     vehicle: VehicleSpec = msgspec.field(default_factory=VehicleSpec)
+    mission: MissionSpec = msgspec.field(default_factory=MissionSpec)
+    mocap: MocapSpec = msgspec.field(default_factory=MocapSpec)
+    bus: BusSpec = msgspec.field(default_factory=BusSpec)
 
     # Parameter objects for the algorithms.
     def cbaa_params(self) -> CbaaParams:

@@ -90,6 +90,38 @@ def samples() -> list[m.Message]:
             loop_rate_hz=20.0,
             loop_p99_ms=4.2,
             warnings=["d3 battery low"],
+            elapsed_s=12.5,
+            drones=[
+                m.DroneStatus(
+                    drone="d1",
+                    position=_vec(),
+                    target="t1",
+                    role=1,
+                    setpoint=_vec(0.1, 0.0, 0.0),
+                    status="flying",
+                )
+            ],
+            obstacles=[m.Obstacle(id="o1", position=_vec(2.0, 2.0, 0.0), radius=0.3)],
+            preset_radius_m=0.5,
+            safety_radius_m=0.2,
+            latency_ms_p50=3.0,
+            latency_ms_p99=8.0,
+        ),
+        m.SimTruth(
+            frame=3,
+            drones=[
+                m.SimDrone(
+                    drone="d1", position=_vec(), velocity=_vec(), phase="flying", battery_pct=80.0
+                )
+            ],
+            targets=[m.BodyState(name="t1", position=_vec())],
+        ),
+        m.MocapFrame(
+            frame=17,
+            bodies=[
+                m.BodyState(name="d1", position=_vec()),
+                m.BodyState(name="t1", position=_vec(), occluded=True),
+            ],
         ),
         m.OperatorCommand(action="land", drone="d2", request_id="op-7", operator="alice"),
         m.OperatorAck(request_id="op-7", ok=True, message="landing d2"),
