@@ -721,7 +721,9 @@ _STOP: Final = object()
 class Server(Generic[_Req, _Rep]):
     """Answers queries on a key with ``handler(request) -> reply``. Create with :func:`serve`.
 
-    Queries are queued by Zenoh's thread and handled one at a time on a worker thread. A payload
+    Queries are queued by Zenoh's thread and handled by `workers` worker threads (one by
+    default: in arrival order; more where a slow request must not hold up an urgent one, e.g. a
+    drone's takeoff and its emergency stop). A payload
     that fails validation gets an error reply (and is counted in `stats`); a handler exception
     gets an error reply ``handler error: …`` (counted as ``callback_error``).
     """
@@ -737,9 +739,12 @@ class Server(Generic[_Req, _Rep]):
         stats: m.DecodeStats | None = None,
         clock: Callable[[], float] = time.time,
         max_pending: int = 64,
+        workers: int = 1,
     ) -> None:
         if not m.is_valid_id(src):
             raise ConfigError("src", f"{src!r} is not a valid server name")
+        if workers < 1:
+            raise ConfigError("workers", f"must be >= 1, got {workers}")
         self.key = key
         self.request_type = request_type
         self.src = src
@@ -751,8 +756,13 @@ class Server(Generic[_Req, _Rep]):
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=max_pending)
         self._closed = threading.Event()
         self._rl = _RateLimitedLog(10.0)
-        self._thread = threading.Thread(target=self._work, name=f"serve:{key}", daemon=True)
-        self._thread.start()
+        self._seq_lock = threading.Lock()
+        self._threads = [
+            threading.Thread(target=self._work, name=f"serve:{key}:{k}", daemon=True)
+            for k in range(workers)
+        ]
+        for thread in self._threads:
+            thread.start()
         self._queryable = session.declare_queryable(key, self._on_query)
 
     def _on_query(self, query: zenoh.Query) -> None:
@@ -803,14 +813,17 @@ class Server(Generic[_Req, _Rep]):
                 self._reply_err(query, f"handler error: {exc!r}"[:200])
                 return
             try:
-                data = m.encode(m.stamped(rep, src=self.src, seq=self._seq, stamp=self._clock()))
+                with self._seq_lock:  # a number is used only by a reply that encodes
+                    data = m.encode(
+                        m.stamped(rep, src=self.src, seq=self._seq, stamp=self._clock())
+                    )
+                    self._seq += 1
             except m.InvalidMessage as exc:
                 self._rl.warning(
                     "reply", "%s: handler returned an invalid reply: %s", self.key, exc
                 )
                 self._reply_err(query, f"invalid reply: {exc}"[:200])
                 return
-            self._seq += 1
             query.reply(self._reply_key(query), data, encoding=zenoh.Encoding.APPLICATION_JSON)
             self.handled += 1
         except Exception:
@@ -835,8 +848,11 @@ class Server(Generic[_Req, _Rep]):
         for q in pending:
             if q is not _STOP:
                 self._reply_err(q, "server closing")
-        self._queue.put(_STOP)
-        self._thread.join(timeout_s)
+        for _ in self._threads:
+            self._queue.put(_STOP)
+        deadline = time.monotonic() + timeout_s
+        for thread in self._threads:
+            thread.join(max(0.0, deadline - time.monotonic()))
 
     def __enter__(self) -> Server[_Req, _Rep]:
         return self
@@ -853,9 +869,10 @@ def serve(
     *,
     src: str,
     stats: m.DecodeStats | None = None,
+    workers: int = 1,
 ) -> Server[_Req, _Rep]:
     """Declare a queryable on `key` answering ``handler(request)`` (see :class:`Server`)."""
-    return Server(session, key, request_type, handler, src=src, stats=stats)
+    return Server(session, key, request_type, handler, src=src, stats=stats, workers=workers)
 
 
 # ---------------------------------------------------------------------------------------------

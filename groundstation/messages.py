@@ -341,6 +341,8 @@ class DroneTelemetry(Message, frozen=True, kw_only=True, tag="telemetry"):
     """Same, 99th percentile, ms."""
     failsafe: Text = ""
     """Active failsafe step of the driver ("" none, "hover", "land", "emergency")."""
+    latency_samples_ms: Annotated[list[NonNeg], msgspec.Meta(max_length=MAX_RANGE_SAMPLES)] = []
+    """Latency samples (mocap sample -> rc leaving) since the previous telemetry, ms."""
     """``ok``, ``stale`` (state packets late) or ``lost``."""
     counters: LinkCounters = LinkCounters()
 

@@ -142,9 +142,18 @@ class EncirclementPipeline:
             # mode (v+ = 2 v-bar - v), and constraining mid-period points feeds it.
             v_bar = drone_vel + 0.5 * dt_s * forces.u
             v_bar, safety = separation_filter(
-                drone_pos, drone_vel, v_bar, dt_s, d_drone, obstacle_xy, obstacle_radius,
-                d_obstacle, model="double_integrator", substeps=1, active=self.available,
-            )  # fmt: skip
+                drone_pos,
+                drone_vel,
+                v_bar,
+                dt_s,
+                d_drone,
+                obstacle_xy,
+                obstacle_radius,
+                d_obstacle,
+                model="double_integrator",
+                substeps=1,
+                active=self.available,
+            )
             u = forces.u.copy()
             u[:, :2] = (2.0 / dt_s) * (v_bar[:, :2] - drone_vel[:, :2])
             v_sp = v_bar
@@ -162,7 +171,7 @@ class EncirclementPipeline:
                 model="velocity",
                 substeps=1,
                 active=self.available,
-            )  # fmt: skip (the path is linear in s: its end is the worst point)
+            )
             v_sp = limit_horizontal(v_sp, self.limits.max_speed_mps)
             u = forces.u
         v_sp[~self.available] = 0.0

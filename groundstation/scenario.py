@@ -265,11 +265,56 @@ def parse_scenario(
         _apply_override(data, item)
     try:
         sc = msgspec.convert(data, type=Scenario)
+        _check_finite(sc, "")
+        _check_consistency(sc)
     except msgspec.ValidationError as exc:
-        raise ConfigError(_field_of(exc), str(exc).split(" - at ")[0]) from None
-    _check_finite(sc, "")
-    _check_consistency(sc)
+        field = _field_of(exc)
+        raise ConfigError(field, _with_line(str(exc).split(" - at ")[0], text, field)) from None
+    except ConfigError as exc:
+        raise ConfigError(
+            exc.field, _with_line(str(exc).split(": ", 1)[1], text, exc.field)
+        ) from None
     return sc
+
+
+def line_of(text: str, field: str) -> int | None:
+    """Best-effort 1-based line of `field` (e.g. ``controller.rho_m``, ``drones[1].position``)."""
+    lines = text.splitlines()
+    parts = re.findall(r"[A-Za-z0-9_]+|\[\d+\]", field)
+    start, k = 0, 0
+    while k < len(parts):
+        name = parts[k]
+        index = (
+            int(parts[k + 1][1:-1]) if k + 1 < len(parts) and parts[k + 1].startswith("[") else None
+        )
+        header = re.compile(rf"^\s*\[\[?\s*{re.escape(name)}\s*\]\]?\s*$")
+        keyline = re.compile(rf"^\s*{re.escape(name)}\s*=")
+        found = None
+        for n in range(start, len(lines)):
+            if header.match(lines[n]) or keyline.match(lines[n]):
+                found = n
+                break
+        if found is None:
+            return start + 1 if start else None
+        start = found
+        if index is not None:  # the index-th inline table / [[name]] block after it
+            seen, n = -1, found
+            block = header.match(lines[found]) is not None
+            for n in range(found + (0 if block else 1), len(lines)):
+                if (block and header.match(lines[n])) or (not block and "{" in lines[n]):
+                    seen += 1
+                    if seen == index:
+                        break
+            start = n
+            k += 2
+        else:
+            k += 1
+    return start + 1
+
+
+def _with_line(message: str, text: str, field: str) -> str:
+    line = line_of(text, field)
+    return f"{message} (line {line})" if line else message
 
 
 def _apply_override(data: dict, item: str) -> None:

@@ -10,9 +10,20 @@ import pytest
 GS = [sys.executable, "-m", "groundstation.cli"]
 
 REPORT_KEYS = {
-    "scenario", "seed", "steps", "dt_s", "drones", "targets", "estimation_error_m", "as_error_m",
-    "min_separation_m", "min_obstacle_clearance_m", "collisions", "assignment", "cbaa_rounds",
-}  # fmt: skip
+    "scenario",
+    "seed",
+    "steps",
+    "dt_s",
+    "drones",
+    "targets",
+    "estimation_error_m",
+    "as_error_m",
+    "min_separation_m",
+    "min_obstacle_clearance_m",
+    "collisions",
+    "assignment",
+    "cbaa_rounds",
+}
 
 
 def run(*args: str) -> subprocess.CompletedProcess:

@@ -22,9 +22,18 @@ def test_attraction_alone_is_dead_beat_onto_the_preset_shape():
     vel = np.array([[0.3, 0.1, 0.0], [-0.2, 0.5, 0.0]])
     s, nu = np.array([[0.5, 0.5]]), np.array([[0.2, -0.1]])
     f = acceleration_law(
-        4.0, pos, vel, np.array([0, 0]), np.array([1.0, -1.0]), s, nu, np.array([True]),
-        np.zeros((0, 2)), np.zeros(0), EncirclementParams(horizon_s=0.8, r_safe_m=0.01),
-    )  # fmt: skip
+        4.0,
+        pos,
+        vel,
+        np.array([0, 0]),
+        np.array([1.0, -1.0]),
+        s,
+        nu,
+        np.array([True]),
+        np.zeros((0, 2)),
+        np.zeros(0),
+        EncirclementParams(horizon_s=0.8, r_safe_m=0.01),
+    )
     t = 0.8
     nxt = pos + t * vel + 0.5 * t * t * f.u
     s_next = s[0] + t * nu[0]
@@ -47,16 +56,34 @@ def test_repulsion_opposing_attraction_is_not_capped():
     p = EncirclementParams(horizon_s=0.8, eps_cap=0.001)
     pos = np.array([[0.0, 0.0, 2.0]])
     f = acceleration_law(
-        0.0, pos, np.zeros((1, 3)), np.array([0]), np.array([1.0]), np.array([[3.0, 0.0]]),
-        np.zeros((1, 2)), np.array([True]), np.array([[0.25, 0.0]]), np.zeros(1), p,
-    )  # fmt: skip
+        0.0,
+        pos,
+        np.zeros((1, 3)),
+        np.array([0]),
+        np.array([1.0]),
+        np.array([[3.0, 0.0]]),
+        np.zeros((1, 2)),
+        np.array([True]),
+        np.array([[0.25, 0.0]]),
+        np.zeros(1),
+        p,
+    )
     assert f.repulsive[0, 0] < 0 and not f.repulsive_capped[0]
     assert np.linalg.norm(f.repulsive[0]) > p.eps_cap
     # Obstacle behind the drone: repulsion would push it into the target, so it is capped.
     f = acceleration_law(
-        0.0, pos, np.zeros((1, 3)), np.array([0]), np.array([1.0]), np.array([[3.0, 0.0]]),
-        np.zeros((1, 2)), np.array([True]), np.array([[-0.25, 0.0]]), np.zeros(1), p,
-    )  # fmt: skip
+        0.0,
+        pos,
+        np.zeros((1, 3)),
+        np.array([0]),
+        np.array([1.0]),
+        np.array([[3.0, 0.0]]),
+        np.zeros((1, 2)),
+        np.array([True]),
+        np.array([[-0.25, 0.0]]),
+        np.zeros(1),
+        p,
+    )
     assert f.repulsive_capped[0]
     assert np.linalg.norm(f.repulsive[0]) <= p.eps_cap + 1e-12
 
@@ -72,10 +99,18 @@ def test_forces_are_finite_and_capped_forces_within_eps(seed, eps):
     vel = rng.normal(0, 1, (n, 3))
     p = EncirclementParams(horizon_s=float(rng.uniform(0.05, 1.0)), eps_cap=eps)
     f = acceleration_law(
-        float(rng.uniform(0, 100)), pos, vel, rng.integers(-1, m, n), rng.choice([-1.0, 1.0], n),
-        rng.uniform(-2, 2, (m, 2)), rng.normal(0, 0.5, (m, 2)), rng.random(m) < 0.8,
-        rng.uniform(-2, 2, (o, 2)), rng.uniform(0, 0.3, o), p,
-    )  # fmt: skip
+        float(rng.uniform(0, 100)),
+        pos,
+        vel,
+        rng.integers(-1, m, n),
+        rng.choice([-1.0, 1.0], n),
+        rng.uniform(-2, 2, (m, 2)),
+        rng.normal(0, 0.5, (m, 2)),
+        rng.random(m) < 0.8,
+        rng.uniform(-2, 2, (o, 2)),
+        rng.uniform(0, 0.3, o),
+        p,
+    )
     for arr in (f.attractive, f.interaction, f.repulsive, f.u):
         assert np.all(np.isfinite(arr))
     assert np.all(np.linalg.norm(f.interaction[f.interaction_capped], axis=1) <= eps + 1e-9)
@@ -87,9 +122,10 @@ def test_velocity_setpoint_never_exceeds_the_limits(seed):
     rng = np.random.default_rng(seed)
     n = 6
     limits = VehicleLimits(
-        max_speed_mps=float(rng.uniform(0.1, 3)), max_accel_mps2=float(rng.uniform(0.1, 5)),
+        max_speed_mps=float(rng.uniform(0.1, 3)),
+        max_accel_mps2=float(rng.uniform(0.1, 5)),
         max_climb_mps=float(rng.uniform(0.1, 1)),
-    )  # fmt: skip
+    )
     u = rng.normal(0, 50, (n, 3))
     u[rng.random((n, 3)) < 0.05] = np.nan
     prev = rng.normal(0, 2, (n, 3))
@@ -123,9 +159,18 @@ def test_separation_filter_keeps_predicted_paths_apart(seed, model):
     vel = rng.normal(0, 0.5, (n, 3)) if model == "double_integrator" else np.zeros((n, 3))
     want = rng.normal(0, 1.0, (n, 3))
     out, report = separation_filter(
-        pos, vel, want, t, d_min, np.zeros((0, 2)), np.zeros(0), 0.25, model=model,
-        substeps=1 if model == "double_integrator" else 4, iterations=200,
-    )  # fmt: skip
+        pos,
+        vel,
+        want,
+        t,
+        d_min,
+        np.zeros((0, 2)),
+        np.zeros(0),
+        0.25,
+        model=model,
+        substeps=1 if model == "double_integrator" else 4,
+        iterations=200,
+    )
     if model == "velocity":
         ends = [pos[:, :2] + s * out[:, :2] for s in np.linspace(t / 4, t, 4)]
     else:

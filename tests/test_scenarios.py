@@ -59,9 +59,11 @@ def test_fused_estimator_beats_the_paper_dtse_by_30_percent():
     for mode in ("dtse", "fused"):
         sc = load_scenario("paper-sec5", [f'estimator.mode="{mode}"'])
         errors[mode] = np.mean(
-            [np.nanmean(r.estimation_error_m[r.estimation_error_m.shape[0] // 2 :])
-             for r in (run_scenario(sc, seed=s) for s in range(8))]
-        )  # fmt: skip
+            [
+                np.nanmean(r.estimation_error_m[r.estimation_error_m.shape[0] // 2 :])
+                for r in (run_scenario(sc, seed=s) for s in range(8))
+            ]
+        )
     assert errors["fused"] <= 0.7 * errors["dtse"]
 
 

@@ -252,9 +252,15 @@ class TargetEstimator:
             if live.any():
                 j = np.flatnonzero(live)
                 theta, c, ups = pair_output(
-                    ms[ii[j], j], ms[gg[j], j], frame.drone_xy[ii[j]], frame.drone_xy[gg[j]],
-                    frame.q[ii[j]], frame.q[gg[j]], f, p.variance,
-                )  # fmt: skip
+                    ms[ii[j], j],
+                    ms[gg[j], j],
+                    frame.drone_xy[ii[j]],
+                    frame.drone_xy[gg[j]],
+                    frame.q[ii[j]],
+                    frame.q[gg[j]],
+                    f,
+                    p.variance,
+                )
                 offset = frame.q[ii[j]] - frame.q[gg[j]]
                 self.eta[j], self.zeta[j] = update_scalar(
                     self.eta[j], self.zeta[j], c, theta, offset, ups

@@ -1,0 +1,380 @@
+"""The range adapter core: motion-capture poses in, what each drone senses out.
+
+The paper's drones measure ranges to the targets (Sec. II-B); in the Tello experiment these were
+computed from Vicon poses. :class:`RangeAdapter` does that computation, with no sockets and no
+clock of its own (the processing time ``now`` is passed in):
+
+* per frame, one :class:`~groundstation.messages.Pose` per known body (drones and targets);
+* one :class:`~groundstation.messages.RangeScan` per drone with a fresh, accepted pose: the
+  drone's own position; for every target whose horizontal distance ``d = ||F x - s||`` is within
+  ``sensing.r2_m``, ``f = sensing.samples_per_period`` samples ``d + N(0, q)`` with
+  ``q = sensing.range_variance`` (seeded generator; ``q = 0`` gives exact ranges; samples are
+  clipped at 0 since a range cannot be negative, which biases them only when d is within a few
+  sigma of 0); the mission's static obstacles whose surface is within r2 (centre distance minus
+  radius); ``source_stamp`` = the frame's stamp.
+
+Validation, per body and frame. A rejected pose is counted (:attr:`RangeAdapter.rejected`, by
+body and reason) and logged at most once per (body, reason) per ``log_interval_s``:
+
+==============  ==============================================================================
+reason          meaning
+==============  ==============================================================================
+``nonfinite``   a position coordinate is NaN or infinite
+``occluded``    the source says the body was not seen in this frame
+``unknown``     the body is neither a mission drone nor a target
+``jump``        speed since the body's last accepted pose above ``max_speed_mps`` (10 m/s)
+``stamp``       the frame is not newer than the body's last accepted pose (replay, reordering)
+``missing``     a drone or target absent from the frame (counted, not logged per frame)
+==============  ==============================================================================
+
+A drone whose pose is rejected, missing or stale (``now - stamp > stale_after_s``, 0.1 s) gets no
+RangeScan that frame. A target is ranged from its last accepted pose unless that pose is stale,
+so a target occluded for one frame is still ranged, a target lost for longer is left out. After
+a jump the body's reference stays its last accepted pose, so a real relocation is accepted again
+once the implied speed falls below the limit. Occluded bodies with a known last pose are still
+reported as Pose (``occluded=True``, ``quality=0``, ``source_stamp`` of that last pose).
+
+Never raises on data: anything unexpected in one body is counted as ``internal``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.mocap.sources import BodySample, PoseFrame
+from groundstation import messages as m
+from groundstation.scenario import Scenario
+
+__all__ = [
+    "REJECT_REASONS",
+    "AdapterConfig",
+    "AdapterOutput",
+    "ObstacleInfo",
+    "RangeAdapter",
+]
+
+log = logging.getLogger(__name__)
+
+REJECT_REASONS = ("nonfinite", "occluded", "unknown", "jump", "stamp", "missing", "internal")
+
+
+@dataclass(frozen=True)
+class ObstacleInfo:
+    id: str
+    x: float
+    y: float
+    radius: float = 0.0
+
+
+@dataclass(frozen=True)
+class AdapterConfig:
+    """What the adapter needs from a mission. Build with :meth:`from_scenario`."""
+
+    drones: dict[str, str]
+    """Drone id → mocap body name."""
+    targets: dict[str, str]
+    """Target id → mocap body name."""
+    obstacles: tuple[ObstacleInfo, ...] = ()
+    r2_m: float = 6.0
+    range_variance: float = 0.0
+    """q, m² (variance of one sample)."""
+    samples_per_period: int = 1
+    max_speed_mps: float = 10.0
+    """Poses implying a faster motion since the last accepted one are rejected (``jump``)."""
+    stale_after_s: float = 0.1
+    """A pose older than this at processing time is not used."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.r2_m) and self.r2_m > 0):
+            raise ValueError("r2_m must be > 0")
+        if not (math.isfinite(self.range_variance) and self.range_variance >= 0):
+            raise ValueError("range_variance must be >= 0")
+        if not 1 <= self.samples_per_period <= m.MAX_RANGE_SAMPLES:
+            raise ValueError(f"samples_per_period must be in 1..{m.MAX_RANGE_SAMPLES}")
+        if not (self.max_speed_mps > 0 and self.stale_after_s > 0):
+            raise ValueError("max_speed_mps and stale_after_s must be > 0")
+        bodies = list(self.drones.values()) + list(self.targets.values())
+        if len(set(bodies)) != len(bodies):
+            raise ValueError("two drones/targets share a mocap body name")
+
+    @classmethod
+    def from_scenario(
+        cls, sc: Scenario, *, max_speed_mps: float = 10.0, stale_after_s: float = 0.1
+    ) -> AdapterConfig:
+        return cls(
+            drones={d.id: d.body_name for d in sc.drones},
+            targets={t.id: t.body_name for t in sc.targets},
+            obstacles=tuple(
+                ObstacleInfo(o.id, float(o.position[0]), float(o.position[1]), float(o.radius))
+                for o in sc.obstacles
+            ),
+            r2_m=sc.sensing.r2_m,
+            range_variance=sc.sensing.range_variance,
+            samples_per_period=sc.sensing.samples_per_period,
+            max_speed_mps=max_speed_mps,
+            stale_after_s=stale_after_s,
+        )
+
+
+@dataclass
+class AdapterOutput:
+    """What one frame produced (unstamped messages: a Publisher stamps them)."""
+
+    poses: list[m.Pose] = field(default_factory=list)
+    scans: list[m.RangeScan] = field(default_factory=list)
+
+
+@dataclass
+class _Track:
+    position: np.ndarray
+    stamp: float
+    quaternion: np.ndarray | None
+
+
+class RangeAdapter:
+    """Turns :class:`~drivers.mocap.sources.PoseFrame` s into Poses and RangeScans.
+
+    Args:
+        config: bodies, obstacles, sensing and validation parameters.
+        rng: a seeded generator (or a seed) for the range noise.
+        log_interval_s: at most one log line per (body, reason) per this many seconds.
+        log_clock: monotonic clock of the log rate limit.
+
+    Not thread-safe: call :meth:`process` from one thread.
+    """
+
+    def __init__(
+        self,
+        config: AdapterConfig,
+        rng: np.random.Generator | int | None = 0,
+        *,
+        log_interval_s: float = 10.0,
+        log_clock: Callable[[], float] = time.monotonic,
+        logger: logging.Logger | None = None,
+    ) -> None:
+        self.config = config
+        self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        self._sigma = math.sqrt(config.range_variance)
+        self._body_to_drone = {b: d for d, b in config.drones.items()}
+        self._body_to_target = {b: t for t, b in config.targets.items()}
+        self._tracks: dict[str, _Track] = {}
+        self._lock = threading.Lock()  # counters are read from other threads
+        self._rejected: dict[tuple[str, str], int] = {}
+        self._last_log: dict[tuple[str, str], float] = {}
+        self._suppressed: dict[tuple[str, str], int] = {}
+        self._log_interval_s = log_interval_s
+        self._log_clock = log_clock
+        self._log = logger or log
+        self.log_lines = 0
+        self.frames = 0
+        self.scans_out = 0
+        self.scans_withheld = 0
+        """Drone-frames that produced no scan (rejected, missing or stale pose)."""
+        self._obst_xy = np.array([[o.x, o.y] for o in config.obstacles], dtype=float).reshape(-1, 2)
+        self._obst_r = np.array([o.radius for o in config.obstacles], dtype=float)
+
+    # ---- counters ------------------------------------------------------------------------------
+    def rejected(self, reason: str | None = None, body: str | None = None) -> int:
+        """Rejections matching `reason` and `body` (None matches any)."""
+        with self._lock:
+            return sum(
+                n
+                for (b, r), n in self._rejected.items()
+                if (reason is None or r == reason) and (body is None or b == body)
+            )
+
+    def snapshot(self) -> dict[str, object]:
+        """Plain-dict counters for status lines and reports."""
+        with self._lock:
+            rej = {f"{b}/{r}": n for (b, r), n in self._rejected.items()}
+        return {
+            "frames": self.frames,
+            "scans": self.scans_out,
+            "scans_withheld": self.scans_withheld,
+            "rejected": rej,
+        }
+
+    def _reject(self, body: str, reason: str, detail: str = "", *, quiet: bool = False) -> None:
+        key = (body, reason)
+        with self._lock:
+            self._rejected[key] = total = self._rejected.get(key, 0) + 1
+            if quiet:
+                return
+            now = self._log_clock()
+            last = self._last_log.get(key)
+            if last is not None and now - last < self._log_interval_s:
+                self._suppressed[key] = self._suppressed.get(key, 0) + 1
+                return
+            self._last_log[key] = now
+            more = self._suppressed.pop(key, 0)
+            self.log_lines += 1
+        self._log.warning(
+            "mocap adapter: rejected pose of %s: %s%s%s [total %d]",
+            body,
+            reason,
+            f" ({detail})" if detail else "",
+            f" (+{more} more since last report)" if more else "",
+            total,
+        )
+
+    # ---- processing ------------------------------------------------------------------------------
+    def process(self, frame: PoseFrame, now: float) -> AdapterOutput:
+        """Validate one frame and compute the poses and range scans. `now`: time.time() s."""
+        out = AdapterOutput()
+        self.frames += 1
+        try:
+            stamp = float(frame.stamp)
+            if not math.isfinite(stamp):
+                raise ValueError("non-finite frame stamp")
+        except Exception:
+            for body in frame.bodies:
+                self._reject(str(body), "stamp", "bad frame stamp")
+            self.scans_withheld += len(self.config.drones)
+            return out
+        accepted: set[str] = set()
+        for body, sample in frame.bodies.items():
+            try:
+                pose = self._accept(str(body), sample, stamp)
+            except Exception as exc:
+                self._reject(str(body), "internal", repr(exc)[:120])
+                continue
+            if pose is not None:
+                out.poses.append(pose)
+                if not pose.occluded:
+                    accepted.add(str(body))
+        for body in (*self.config.drones.values(), *self.config.targets.values()):
+            if body not in frame.bodies:
+                self._reject(body, "missing", quiet=True)
+        # Targets usable this frame: last accepted pose, not stale.
+        target_ids: list[str] = []
+        target_xy: list[np.ndarray] = []
+        for tid, body in self.config.targets.items():
+            tr = self._tracks.get(body)
+            if tr is not None and now - tr.stamp <= self.config.stale_after_s:
+                target_ids.append(tid)
+                target_xy.append(tr.position[:2])
+        txy = np.array(target_xy, dtype=float).reshape(-1, 2)
+        for did, body in self.config.drones.items():
+            tr = self._tracks.get(body)
+            if body not in accepted or tr is None or now - tr.stamp > self.config.stale_after_s:
+                self.scans_withheld += 1
+                continue
+            try:
+                out.scans.append(self._scan(did, tr.position, stamp, target_ids, txy))
+                self.scans_out += 1
+            except Exception as exc:
+                self._reject(body, "internal", repr(exc)[:120])
+        return out
+
+    def _accept(self, body: str, sample: BodySample, stamp: float) -> m.Pose | None:
+        if body not in self._body_to_drone and body not in self._body_to_target:
+            self._reject(body, "unknown")
+            return None
+        track = self._tracks.get(body)
+        if sample.occluded:
+            self._reject(body, "occluded")
+            if track is None:
+                return None
+            return m.Pose(
+                body=body,
+                position=_vec3(track.position),
+                orientation=_quat(track.quaternion),
+                quality=0.0,
+                occluded=True,
+                source_stamp=max(track.stamp, 0.0),
+            )
+        pos = np.asarray(sample.position, dtype=float).reshape(3)
+        if not np.all(np.isfinite(pos)):
+            self._reject(body, "nonfinite", f"position {pos.tolist()}")
+            return None
+        if track is not None:
+            dt = stamp - track.stamp
+            if dt <= 0.0:
+                self._reject(body, "stamp", f"stamp {stamp:.3f} not after {track.stamp:.3f}")
+                return None
+            speed = float(np.linalg.norm(pos - track.position)) / dt
+            if speed > self.config.max_speed_mps:
+                self._reject(body, "jump", f"{speed:.1f} m/s over {dt * 1e3:.0f} ms")
+                return None
+        quat = _normalised(sample.quaternion)
+        self._tracks[body] = _Track(position=pos, stamp=stamp, quaternion=quat)
+        return m.Pose(
+            body=body,
+            position=_vec3(pos),
+            orientation=_quat(quat),
+            source_stamp=max(stamp, 0.0),
+        )
+
+    def _scan(
+        self,
+        drone: str,
+        position: np.ndarray,
+        stamp: float,
+        target_ids: list[str],
+        target_xy: np.ndarray,
+    ) -> m.RangeScan:
+        cfg = self.config
+        ranges: list[m.TargetRange] = []
+        if target_ids:
+            d = np.linalg.norm(target_xy - position[None, :2], axis=1)
+            for tid, dist in zip(target_ids, d, strict=True):
+                if dist > cfg.r2_m:
+                    continue
+                if self._sigma > 0.0:
+                    samples = dist + self.rng.normal(0.0, self._sigma, cfg.samples_per_period)
+                    samples = np.maximum(samples, 0.0)
+                else:
+                    samples = np.full(cfg.samples_per_period, dist)
+                ranges.append(
+                    m.TargetRange(
+                        target=tid,
+                        samples=[float(s) for s in samples],
+                        q=float(cfg.range_variance),
+                    )
+                )
+        obstacles: list[m.Obstacle] = []
+        if len(cfg.obstacles):
+            gap = np.linalg.norm(self._obst_xy - position[None, :2], axis=1) - self._obst_r
+            for o, g in zip(cfg.obstacles, gap, strict=True):
+                if g <= cfg.r2_m:
+                    obstacles.append(
+                        m.Obstacle(id=o.id, position=m.Vec3(x=o.x, y=o.y, z=0.0), radius=o.radius)
+                    )
+        return m.RangeScan(
+            drone=drone,
+            position=_vec3(position),
+            ranges=ranges,
+            obstacles=obstacles,
+            source_stamp=max(stamp, 0.0),
+        )
+
+    def bodies(self) -> Iterable[str]:
+        """Every body name the adapter knows."""
+        return (*self.config.drones.values(), *self.config.targets.values())
+
+
+def _vec3(p: np.ndarray) -> m.Vec3:
+    return m.Vec3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+
+
+def _normalised(q: np.ndarray | None) -> np.ndarray | None:
+    if q is None:
+        return None
+    arr = np.asarray(q, dtype=float).reshape(4)
+    n = float(np.linalg.norm(arr))
+    if not (math.isfinite(n) and n > 1e-6):
+        return None
+    return arr / n
+
+
+def _quat(q: np.ndarray | None) -> m.Quaternion | None:
+    if q is None:
+        return None
+    return m.Quaternion(w=float(q[0]), x=float(q[1]), y=float(q[2]), z=float(q[3]))

@@ -1,0 +1,5 @@
+import sys
+
+from drivers.tello.node import main
+
+sys.exit(main())

@@ -1,0 +1,380 @@
+"""The Tello driver process: the fleet link on the Zenoh bus.
+
+* Telemetry per drone at the state rate (10 Hz): state fields, link age and state, command
+  round trip, setpoint age, rc rate, latency (mocap sample -> rc datagram leaving, from the
+  setpoint's `source_stamp`), the active failsafe.
+* Setpoints per drone, sent as `rc` at a fixed rate by one loop. The setpoint watchdog judges
+  by data age: no fresh setpoint for 0.3 s -> hover (`rc 0 0 0 0`), 1.5 s -> land. A frozen
+  executive is caught as surely as a dead one.
+* Commands (connect, takeoff, land, emergency, hover) as queries answered with an ack; several
+  workers, so an emergency never waits behind a takeoff.
+* Keep-alive inside the 15 s auto-land window; a liveliness token per drone whose link is up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.tello.link import TelloFleetLink
+from drivers.tello.watchdog import SetpointWatchdog
+from groundstation import bus, keys
+from groundstation import messages as m
+from groundstation.errors import GroundStationError, LinkError
+from groundstation.scenario import Scenario, load_scenario
+
+log = logging.getLogger("drivers.tello")
+
+PROCESS = "tello_driver"
+STALE_AFTER_S = 0.5  # state older than this: link "stale"
+LOST_AFTER_S = 1.0  # older than this: link "lost"
+LATENCY_WINDOW = 400
+
+
+@dataclass
+class _DroneRuntime:
+    drone: str
+    setpoint: m.VelocitySetpoint | None = None
+    setpoint_at: float | None = None  # monotonic receipt time
+    fresh_stamp: float | None = None  # source_stamp not yet turned into a latency sample
+    failsafe: str = ""
+    landing: bool = False
+    rc_times: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))
+    latency_ms: collections.deque = field(
+        default_factory=lambda: collections.deque(maxlen=LATENCY_WINDOW)
+    )
+    new_latency_ms: list[float] = field(default_factory=list)
+    token: object | None = None
+
+
+class TelloDriverNode:
+    """Owns the link and the bus endpoints of one fleet. Start with `run(stop_event)`."""
+
+    def __init__(
+        self,
+        mission: Scenario,
+        addresses: dict[str, str],
+        session,
+        *,
+        fleet: str,
+        rc_rate_hz: float = 20.0,
+        telemetry_rate_hz: float = 10.0,
+        watchdog: SetpointWatchdog | None = None,
+        link_kwargs: dict | None = None,
+    ) -> None:
+        self.mission = mission
+        self.fleet = fleet
+        self.session = session
+        self.rc_period = 1.0 / rc_rate_hz
+        self.telemetry_period = 1.0 / telemetry_rate_hz
+        self.watchdog = watchdog or SetpointWatchdog()
+        self.link = TelloFleetLink(addresses, **(link_kwargs or {}))
+        self.lock = threading.Lock()
+        self.drones = {d: _DroneRuntime(d) for d in addresses}
+        self._telemetry = {}
+        self._servers = []
+        self._subs = []
+        self._process_token = None
+
+    # ---- bus wiring ----------------------------------------------------------------------
+    def start(self) -> None:
+        self.link.open()
+        s = self.session
+        for d in self.drones:
+            self._telemetry[d] = bus.Publisher(
+                s, keys.telemetry(self.fleet, d), m.DroneTelemetry, src=PROCESS
+            )
+            self._servers.append(
+                bus.serve(
+                    s,
+                    keys.command(self.fleet, d),
+                    m.DroneCommand,
+                    self._on_command,
+                    src=PROCESS,
+                    workers=4,
+                )
+            )
+        self._subs.append(
+            bus.subscribe(s, keys.all_setpoints(self.fleet), m.VelocitySetpoint, self._on_setpoint)
+        )
+        self._process_token = bus.declare_alive(s, keys.alive(self.fleet, PROCESS))
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.close()
+        for server in self._servers:
+            server.close()
+        for rt in self.drones.values():
+            if rt.token is not None:
+                rt.token.undeclare()
+                rt.token = None
+        if self._process_token is not None:
+            self._process_token.undeclare()
+        self.link.close()
+
+    # ---- inputs --------------------------------------------------------------------------
+    def _on_setpoint(self, sp: m.VelocitySetpoint) -> None:
+        rt = self.drones.get(sp.drone)
+        if rt is None:
+            return
+        with self.lock:
+            rt.setpoint = sp
+            rt.setpoint_at = time.monotonic()
+            rt.fresh_stamp = sp.source_stamp
+
+    def _on_command(self, cmd: m.DroneCommand) -> m.CommandAck:
+        if cmd.drone not in self.drones:
+            return m.CommandAck(
+                request_id=cmd.request_id, drone=cmd.drone, ok=False, error="unknown drone"
+            )
+        t0 = time.monotonic()
+        rt = self.drones[cmd.drone]
+        try:
+            if cmd.action == "connect":
+                self.link.connect(cmd.drone)
+            elif cmd.action == "takeoff":
+                with self.lock:
+                    rt.setpoint, rt.setpoint_at, rt.failsafe, rt.landing = None, None, "", False
+                self.link.takeoff(cmd.drone)
+            elif cmd.action == "land":
+                self._land(cmd.drone, reason="")
+            elif cmd.action == "emergency":
+                with self.lock:
+                    rt.landing = True
+                    rt.failsafe = "emergency"
+                self.link.emergency(cmd.drone)
+            elif cmd.action == "hover":
+                with self.lock:
+                    rt.setpoint = None
+                self.link.send_rc(cmd.drone, 0, 0, 0, 0)
+        except LinkError as exc:
+            return m.CommandAck(
+                request_id=cmd.request_id,
+                drone=cmd.drone,
+                ok=False,
+                error=str(exc)[:128],
+                rtt_ms=(time.monotonic() - t0) * 1e3,
+            )
+        return m.CommandAck(
+            request_id=cmd.request_id,
+            drone=cmd.drone,
+            ok=True,
+            rtt_ms=(time.monotonic() - t0) * 1e3,
+        )
+
+    def _land(self, drone: str, reason: str) -> None:
+        rt = self.drones[drone]
+        with self.lock:
+            rt.landing = True
+            if reason:
+                rt.failsafe = reason
+        try:
+            self.link.land(drone)
+        finally:
+            with self.lock:
+                rt.landing = False
+                rt.setpoint = None
+
+    def _land_in_background(self, drone: str, reason: str) -> None:
+        rt = self.drones[drone]
+        with self.lock:
+            if rt.landing:
+                return
+            rt.landing = True
+        log.warning("%s: %s -> landing", drone, reason)
+
+        def work() -> None:
+            try:
+                self._land(drone, reason)
+            except LinkError as exc:
+                log.error("%s: watchdog land failed: %s", drone, exc)
+
+        threading.Thread(target=work, name=f"land:{drone}", daemon=True).start()
+
+    # ---- loops ---------------------------------------------------------------------------
+    def rc_tick(self, now: float) -> None:
+        """One rc period: follow, hover or land each flying drone (setpoint watchdog)."""
+        for drone, rt in self.drones.items():
+            if not self.link.is_flying(drone):
+                continue
+            with self.lock:
+                if rt.landing:
+                    continue
+                sp, sp_at, stamp = rt.setpoint, rt.setpoint_at, rt.fresh_stamp
+                rt.fresh_stamp = None
+            action = self.watchdog.action(now, sp_at)
+            try:
+                if action == "land":
+                    self._land_in_background(drone, "land: no setpoint for 1.5 s")
+                    continue
+                if action == "hover" or sp is None:
+                    self.link.send_rc(drone, 0, 0, 0, 0)
+                    with self.lock:
+                        rt.failsafe = "hover" if sp_at is not None else ""
+                else:
+                    self.link.send_velocity(drone, sp.vx, sp.vy, sp.vz, sp.yaw_rate_dps)
+                    left = time.time()
+                    with self.lock:
+                        rt.failsafe = ""
+                        if stamp is not None:
+                            sample = max(0.0, (left - stamp) * 1e3)
+                            rt.latency_ms.append(sample)
+                            if len(rt.new_latency_ms) < m.MAX_RANGE_SAMPLES:
+                                rt.new_latency_ms.append(sample)
+                with self.lock:
+                    rt.rc_times.append(now)
+            except LinkError as exc:
+                log.warning("%s: rc not sent: %s", drone, exc)
+        self.link.keepalive()
+
+    def publish_telemetry(self, now: float) -> None:
+        for drone, rt in self.drones.items():
+            st = self.link.state(drone)
+            stats = self.link.stats(drone)
+            age = st.age_s(now) if st is not None else float("inf")
+            link_state = "ok" if age < STALE_AFTER_S else "stale" if age < LOST_AFTER_S else "lost"
+            self._update_token(rt, link_state != "lost")
+            if st is None:
+                continue
+            with self.lock:
+                lat = np.array(rt.latency_ms) if rt.latency_ms else None
+                new = rt.new_latency_ms
+                rt.new_latency_ms = []
+                rc_rate = sum(1 for t in rt.rc_times if now - t <= 1.0)
+                sp_age = None if rt.setpoint_at is None else max(0.0, now - rt.setpoint_at)
+                failsafe = rt.failsafe
+            vx, vy, vz = st.velocity_world_mps
+            self._telemetry[drone].put(
+                m.DroneTelemetry(
+                    drone=drone,
+                    velocity=m.Vec3(x=vx, y=vy, z=vz),
+                    height_m=st.height_m,
+                    yaw_deg=st.yaw_deg,
+                    battery_pct=round(min(max(st.battery_pct, 0), 100)),
+                    temp_low_c=st.temp_low_c,
+                    temp_high_c=st.temp_high_c,
+                    link_age_s=max(0.0, min(age, 1e6)),
+                    rtt_ms=stats.last_rtt_ms,
+                    flying=self.link.is_flying(drone),
+                    link_state=link_state,
+                    counters=m.LinkCounters(
+                        state_ok=stats.state_ok,
+                        state_bad=stats.state_malformed,
+                        timeouts=stats.timeouts,
+                    ),
+                    setpoint_age_s=sp_age,
+                    rc_rate_hz=float(rc_rate),
+                    latency_ms_p50=None if lat is None else float(np.percentile(lat, 50)),
+                    latency_ms_p99=None if lat is None else float(np.percentile(lat, 99)),
+                    failsafe=failsafe,
+                    latency_samples_ms=new,
+                )
+            )
+
+    def _update_token(self, rt: _DroneRuntime, up: bool) -> None:
+        if up and rt.token is None:
+            rt.token = bus.declare_alive(self.session, keys.alive_drone(self.fleet, rt.drone))
+        elif not up and rt.token is not None:
+            rt.token.undeclare()
+            rt.token = None
+
+    def run(self, stop: threading.Event) -> None:
+        """rc at its fixed rate and telemetry at its rate, paced on absolute deadlines."""
+        next_rc = next_tm = time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            if now >= next_rc:
+                try:
+                    self.rc_tick(now)
+                except Exception:  # the loop must not die
+                    log.exception("rc tick failed")
+                next_rc += self.rc_period
+                if next_rc < now:  # overrun: skip, do not burst
+                    next_rc = now + self.rc_period
+            if now >= next_tm:
+                try:
+                    self.publish_telemetry(now)
+                except Exception:
+                    log.exception("telemetry failed")
+                next_tm += self.telemetry_period
+                if next_tm < now:
+                    next_tm = now + self.telemetry_period
+            stop.wait(max(0.0, min(next_rc, next_tm) - time.monotonic()))
+
+
+def drone_addresses(mission: Scenario, loopback_base: int | None) -> dict[str, str]:
+    """id -> IPv4. Dry run: 127.0.0.(base + i) like the fake Tellos; else the mission's."""
+    if loopback_base is not None:
+        return {d.id: f"127.0.0.{loopback_base + i}" for i, d in enumerate(mission.drones)}
+    missing = [f"drones[{i}].address" for i, d in enumerate(mission.drones) if not d.address]
+    if missing:
+        raise GroundStationError(f"{missing[0]}: every drone needs an address for a real flight")
+    return {d.id: d.address for d in mission.drones}  # type: ignore[misc]
+
+
+def add_bus_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mission", required=True, help="mission .toml or built-in scenario name")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--connect", action="append", default=[], help="hub/router endpoint")
+    p.add_argument("--bus-mode", choices=["peer", "client"], default="peer")
+    p.add_argument("--fleet", help="key prefix (default: mission.fleet)")
+
+
+def bus_config(args: argparse.Namespace) -> bus.BusConfig:
+    if args.bus_mode == "client":
+        return bus.BusConfig(mode="client", connect=list(args.connect), listen=[])
+    return bus.BusConfig(connect=list(args.connect) or [bus.DEFAULT_HUB_ENDPOINT])
+
+
+def install_stop_signals(stop: threading.Event) -> None:
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m drivers.tello", description=__doc__)
+    add_bus_arguments(p)
+    p.add_argument("--loopback-base", type=int, help="dry run: drone i at 127.0.0.(BASE+i)")
+    p.add_argument("--state-port", type=int, default=8890)
+    p.add_argument("--command-port", type=int, default=8889)
+    p.add_argument("--rc-rate-hz", type=float, default=20.0)
+    p.add_argument("--stick-per-mps", type=float, default=100.0, help="rc units per m/s")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s tello_driver %(message)s")
+    stop = threading.Event()
+    install_stop_signals(stop)
+    try:
+        mission = load_scenario(args.mission, args.set)
+        addresses = drone_addresses(mission, args.loopback_base)
+        with bus.open_session(bus_config(args)) as session:
+            node = TelloDriverNode(
+                mission,
+                addresses,
+                session,
+                fleet=args.fleet or mission.mission.fleet,
+                rc_rate_hz=args.rc_rate_hz,
+                link_kwargs={
+                    "state_port": args.state_port,
+                    "command_port": args.command_port,
+                    "stick_per_mps": args.stick_per_mps,
+                },
+            )
+            node.start()
+            try:
+                print(f"tello_driver ready: {len(addresses)} drones", file=sys.stderr, flush=True)
+                node.run(stop)
+            finally:
+                node.close()
+    except GroundStationError as exc:
+        print(f"tello_driver: error: {exc}", file=sys.stderr)
+        return 2
+    return 0

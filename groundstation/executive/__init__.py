@@ -1,0 +1,1 @@
+"""The executive process (see node.py)."""

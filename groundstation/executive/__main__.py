@@ -1,0 +1,5 @@
+import sys
+
+from groundstation.executive.node import main
+
+sys.exit(main())

@@ -1,0 +1,424 @@
+"""`groundstation demo | dryrun | run | router`: start the live system's processes.
+
+The launcher opens the Zenoh hub (peers on 127.0.0.1 find each other through it), starts each
+process in its own session (so Ctrl-C reaches only the launcher) with a parent-death signal (so
+none outlives it), waits for each to say it is ready, and on Ctrl-C (or the end of a headless
+run) lands every drone first, then stops the processes in reverse order.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import json
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from groundstation import bus, keys
+from groundstation import messages as m
+from groundstation.errors import ConfigError
+from groundstation.scenario import Scenario, load_scenario
+
+READY_TIMEOUT_S = 45.0
+LAND_TIMEOUT_S = 20.0
+STOP_TIMEOUT_S = 5.0
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    ready: threading.Event = field(default_factory=threading.Event)
+    ready_line: str = ""
+
+    def start(self) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self.proc = subprocess.Popen(
+            self.argv,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
+        )
+        threading.Thread(target=self._pump, name=f"log:{self.name}", daemon=True).start()
+
+    def _pump(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        with self.log_path.open("w") as log:
+            for line in self.proc.stdout:
+                log.write(line)
+                log.flush()
+                if not self.ready.is_set() and " ready" in line:
+                    self.ready_line = line.strip()
+                    self.ready.set()
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self) -> None:
+        if not self.alive():
+            return
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(STOP_TIMEOUT_S)
+
+
+@dataclass
+class LiveOptions:
+    mission_arg: str  # scenario name or mission file
+    overrides: list[str]
+    dry_run: bool
+    headless: bool
+    auto: bool
+    seed: int
+    report: str | None
+    hub_port: int
+    state_port: int
+    base_octet: int
+    ui_host: str
+    ui_port: int
+    viewer_only: bool
+    log_dir: Path
+    timeout_s: float | None
+
+
+class LiveSystem:
+    """The processes of one live run and their orderly shutdown."""
+
+    def __init__(self, mission: Scenario, opts: LiveOptions) -> None:
+        self.mission = mission
+        self.opts = opts
+        self.fleet = mission.mission.fleet
+        self.children: list[Child] = []
+        self.session = None
+        self.flying: dict[str, bool] = {}
+        self.phase = "idle"
+        self.lock = threading.Lock()
+        self.last_state: m.ExecutiveState | None = None
+
+    def _common(self) -> list[str]:
+        out = ["--mission", self.opts.mission_arg]
+        for item in self.opts.overrides:
+            out += ["--set", item]
+        return [*out, "--connect", f"tcp/127.0.0.1:{self.opts.hub_port}"]
+
+    def _child(self, name: str, module: str, *extra: str) -> Child:
+        argv = [sys.executable, "-m", module, *self._common(), *extra]
+        return Child(name, argv, self.opts.log_dir / f"{name}.log")
+
+    def plan(self) -> list[Child]:
+        o = self.opts
+        kids = []
+        if o.dry_run:
+            kids.append(
+                self._child(
+                    "sim_backend",
+                    "sim_backend.backend",
+                    "--seed",
+                    str(o.seed),
+                    "--base-octet",
+                    str(o.base_octet),
+                    "--state-port",
+                    str(o.state_port),
+                )
+            )
+        tello = ["--state-port", str(o.state_port), "--command-port", "0"]
+        if o.dry_run:
+            tello += ["--loopback-base", str(o.base_octet)]
+        kids.append(self._child("tello_driver", "drivers.tello", *tello))
+        kids.append(self._child("mocap", "drivers.mocap", "--seed", str(o.seed)))
+        ex = ["--seed", str(o.seed)]
+        if o.auto:
+            ex.append("--auto")
+        if o.report:
+            ex += ["--report", o.report]
+        if o.headless:
+            ex.append("--exit-when-done")
+        kids.append(self._child("executive", "groundstation.executive", *ex))
+        if not o.headless:
+            ui = ["--host", o.ui_host, "--port", str(o.ui_port)]
+            if o.viewer_only:
+                ui.append("--viewer-only")
+            kids.append(self._child("ui", "groundstation.ui", *ui))
+        return kids
+
+    def _on_tm(self, tm: m.DroneTelemetry) -> None:
+        with self.lock:
+            self.flying[tm.drone] = tm.flying
+
+    def _on_state(self, st: m.ExecutiveState) -> None:
+        with self.lock:
+            if st.phase != self.phase:
+                print(f"  phase: {st.phase}  (t = {st.elapsed_s:.1f} s)", flush=True)
+            self.phase = st.phase
+            self.last_state = st
+
+    def run(self) -> int:
+        o = self.opts
+        cfg = bus.BusConfig.hub(o.hub_port)
+        with bus.open_session(cfg) as session:
+            self.session = session
+            subs = [
+                bus.subscribe(
+                    session, keys.all_telemetry(self.fleet), m.DroneTelemetry, self._on_tm
+                ),
+                bus.subscribe(
+                    session, keys.exec_state(self.fleet), m.ExecutiveState, self._on_state
+                ),
+            ]
+            interrupted = threading.Event()
+            previous = signal.signal(signal.SIGINT, lambda *_: interrupted.set())
+            signal.signal(signal.SIGTERM, lambda *_: interrupted.set())
+            try:
+                for child in self.plan():
+                    self.children.append(child)
+                    child.start()
+                    if not self._wait_ready(child, interrupted):
+                        return 1
+                ui = next((c for c in self.children if c.name == "ui"), None)
+                if ui is not None:
+                    print(f"UI: http://{o.ui_host}:{o.ui_port}  (logs in {o.log_dir})", flush=True)
+                else:
+                    print(f"running headless (logs in {o.log_dir})", flush=True)
+                return self._supervise(interrupted)
+            finally:
+                self._shutdown()
+                for sub in subs:
+                    sub.close()
+                signal.signal(signal.SIGINT, previous)
+
+    def _wait_ready(self, child: Child, interrupted: threading.Event) -> bool:
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while time.monotonic() < deadline and not interrupted.is_set():
+            if child.ready.wait(0.1):
+                return True
+            if not child.alive():
+                break
+        tail = child.log_path.read_text()[-2000:] if child.log_path.exists() else ""
+        print(
+            f"groundstation: error: {child.name} did not start; its log ends:\n{tail}",
+            file=sys.stderr,
+        )
+        return False
+
+    def _supervise(self, interrupted: threading.Event) -> int:
+        o = self.opts
+        executive = next(c for c in self.children if c.name == "executive")
+        deadline = None if o.timeout_s is None else time.monotonic() + o.timeout_s
+        while not interrupted.is_set():
+            if o.headless and not executive.alive():
+                return 0 if executive.proc.returncode == 0 else 1
+            dead = [c.name for c in self.children if not c.alive()]
+            if dead:
+                print(f"groundstation: error: process exited: {', '.join(dead)}", file=sys.stderr)
+                return 1
+            if deadline is not None and time.monotonic() > deadline:
+                print("groundstation: error: run timed out", file=sys.stderr)
+                return 1
+            interrupted.wait(0.2)
+        print("interrupted: landing every drone first", flush=True)
+        return 130
+
+    def _shutdown(self) -> None:
+        self._land_all()
+        for child in reversed(self.children):
+            child.stop()
+
+    def _land_all(self) -> None:
+        """Ask the executive to land all; fall back to each driver; wait until none flies."""
+        with self.lock:
+            any_flying = any(self.flying.values())
+        if not any_flying or self.session is None:
+            return
+        req = bus.Requester(
+            self.session,
+            keys.operator_command(self.fleet),
+            m.OperatorCommand,
+            m.OperatorAck,
+            src="launcher",
+            timeout_s=3.0,
+        )
+        ack = req.request(
+            m.OperatorCommand(
+                action="land_all", request_id=uuid.uuid4().hex[:12], operator="launcher"
+            )
+        )
+        if ack is None or not ack.ok:
+            for d in self.flying:
+                r = bus.Requester(
+                    self.session,
+                    keys.command(self.fleet, d),
+                    m.DroneCommand,
+                    m.CommandAck,
+                    src="launcher",
+                    timeout_s=10.0,
+                )
+                r.request(m.DroneCommand(drone=d, action="land", request_id=uuid.uuid4().hex[:12]))
+        deadline = time.monotonic() + LAND_TIMEOUT_S
+        while time.monotonic() < deadline:
+            with self.lock:
+                if not any(self.flying.values()):
+                    print("every drone landed", flush=True)
+                    return
+            time.sleep(0.1)
+        print("groundstation: warning: drones still flying at shutdown", file=sys.stderr)
+
+
+def _print_summary(report_path: str | None) -> None:
+    if not report_path or not Path(report_path).exists():
+        return
+    r = json.loads(Path(report_path).read_text())
+    fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+    print(
+        f"report {report_path}: {r['steps']} encirclement steps at {r['loop_rate_hz']:.1f} Hz, "
+        f"AS error p95 {fmt(r['as_error_m']['p95'])} m, estimation error p95 "
+        f"{fmt(r['estimation_error_m']['p95'])} m, latency p50/p99 {fmt(r['latency_ms']['p50'])}/"
+        f"{fmt(r['latency_ms']['p99'])} ms, collisions {r['collisions']}, final phase "
+        f"{r['final_phase']}"
+    )
+
+
+def _options(
+    args: argparse.Namespace, mission_arg: str, dry_run: bool
+) -> tuple[Scenario, LiveOptions]:
+    overrides = list(args.set or [])
+    if getattr(args, "duration", None) is not None:
+        overrides.append(f"mission.duration_s={args.duration}")
+    mission = load_scenario(mission_arg, overrides)
+    hub_port = args.hub_port if args.hub_port is not None else mission.bus.hub_port
+    if hub_port == 0:
+        hub_port = free_port()
+    state_port = args.state_port if args.state_port else free_port(socket.SOCK_DGRAM)
+    log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="groundstation-"))
+    report = args.report
+    if report is None and args.headless:
+        report = str(log_dir / "report.json")
+    if report is not None:
+        report = str(Path(report).resolve())
+    if not dry_run:
+        if mission.mocap.system == "sim":
+            raise ConfigError("mocap.system", "a real flight needs a motion-capture system")
+        for i, d in enumerate(mission.drones):
+            if not d.address:
+                raise ConfigError(f"drones[{i}].address", f"drone {d.id} has no address")
+    opts = LiveOptions(
+        mission_arg=mission_arg,
+        overrides=overrides,
+        dry_run=dry_run,
+        headless=args.headless,
+        auto=not args.manual,
+        seed=args.seed,
+        report=report,
+        hub_port=hub_port,
+        state_port=state_port,
+        base_octet=args.base_octet,
+        ui_host=args.ui_host,
+        ui_port=args.ui_port,
+        viewer_only=args.viewer_only,
+        log_dir=log_dir,
+        timeout_s=(mission.mission.duration_s + 120.0) if args.headless else None,
+    )
+    return mission, opts
+
+
+def _run_live(args: argparse.Namespace, mission_arg: str, dry_run: bool) -> int:
+    mission, opts = _options(args, mission_arg, dry_run)
+    kind = "dry run" if dry_run else "REAL FLIGHT"
+    print(
+        f"{kind}: {mission.name}, {len(mission.drones)} drones, {len(mission.targets)} targets, "
+        f"fleet {mission.mission.fleet}, bus hub tcp/127.0.0.1:{opts.hub_port}",
+        flush=True,
+    )
+    code = LiveSystem(mission, opts).run()
+    _print_summary(opts.report)
+    return code
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    return _run_live(args, args.scenario, dry_run=True)
+
+
+def cmd_dryrun(args: argparse.Namespace) -> int:
+    return _run_live(args, args.mission, dry_run=True)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    return _run_live(args, args.mission, dry_run=False)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from groundstation.router import run_router_from_args
+
+    return int(run_router_from_args(args) or 0)
+
+
+def _live_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a field")
+    p.add_argument("--headless", action="store_true", help="no web UI; land and exit when done")
+    p.add_argument("--duration", type=float, help="seconds of encirclement before landing")
+    p.add_argument("--report", metavar="FILE", help="write the run report (JSON)")
+    p.add_argument("--manual", action="store_true", help="wait for operator commands")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--hub-port", type=int, help="Zenoh hub port on 127.0.0.1 (0: any free)")
+    p.add_argument("--state-port", type=int, default=0, help="Tello state UDP port (0: free)")
+    p.add_argument("--base-octet", type=int, default=11, help="fake Tello i at 127.0.0.(N+i)")
+    p.add_argument("--ui-host", default="127.0.0.1", help="web UI address (default loopback)")
+    p.add_argument("--ui-port", type=int, default=8080)
+    p.add_argument("--viewer-only", action="store_true", help="UI without control actions")
+    p.add_argument("--log-dir", help="where each process writes its log")
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="the embedded default: sim backend + drivers + executive + UI")
+    p.add_argument("--scenario", default="paper-experiment", help="scenario name or file")
+    _live_arguments(p)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("dryrun", help="a hardware mission file, with the sim backend standing in")
+    p.add_argument("mission", help="mission .toml")
+    _live_arguments(p)
+    p.set_defaults(func=cmd_dryrun)
+
+    p = sub.add_parser("run", help="a mission on real Tellos and motion capture")
+    p.add_argument("mission", help="mission .toml")
+    _live_arguments(p)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("router", help="a Zenoh router for multi-machine set-ups")
+    try:
+        from groundstation.router import add_router_arguments
+
+        add_router_arguments(p)
+    except ImportError:  # pragma: no cover
+        pass
+    p.set_defaults(func=cmd_router)

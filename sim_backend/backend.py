@@ -1,0 +1,711 @@
+"""The sim backend process: fake Tellos over UDP, moving targets and a simulated mocap system.
+
+``python -m sim_backend.backend --mission paper-experiment --connect tcp/127.0.0.1:7447``
+
+What it runs (until SIGINT/SIGTERM, then it closes every socket and the Zenoh session, exit 0):
+
+* one :class:`~sim_backend.fake_tello.FakeTello` per mission drone on ``127.0.0.<base+i>:8889``
+  (Tello SDK over real UDP; state packets to ``127.0.0.1:<state-port>``), starting **on the
+  ground** at the drone's (x, y) with z = 0 (the scenario's z is the flight height the controller
+  uses);
+* the mission's targets (:class:`~sim_backend.world.TargetField`, seeded) and static obstacles;
+* a physics loop in real time at ``--physics-hz`` on absolute deadlines (no drift): simulated
+  time is ``k / physics_hz`` exactly, whatever the scheduling jitter. Mocap samples are extra
+  deadlines of the same clock (the world is stepped to the sample instant before it is read);
+* publishes a :class:`~groundstation.messages.MocapFrame` on ``keys.sim_mocap(fleet)`` at
+  ``mission.mocap_rate_hz`` (every drone's body with its model position and orientation, every
+  target's body at (x, y, 0)); the header ``stamp`` is the wall-clock instant the sample
+  represents; and a :class:`~groundstation.messages.SimTruth` on ``keys.sim_truth(fleet)`` at
+  ``--truth-hz``;
+* holds the liveliness token ``keys.alive(fleet, "sim_backend")``;
+* answers fault-injection queries on :func:`fault_key` (``gs/<fleet>/sim/fault``): JSON
+  :class:`FaultRequest` in, :class:`FaultReply` out (see :func:`request_fault` for a client).
+
+Fault actions (``drone`` None means every drone; ``value`` as listed):
+
+===============  =====================================================================
+action           effect
+===============  =====================================================================
+mute             the drone vanishes from the network (nothing received or sent)
+unmute           undo mute
+reply_delay      every reply delayed by ``value`` s (>= 0, <= 60)
+reply_error      answer ``error`` to every command: on unless ``value`` == 0
+loss             drop each datagram with probability ``value`` in [0, 1], both directions
+jitter           uniform extra delay in [0, ``value``] s (<= 10) on each datagram
+battery          set the battery to ``value`` % in [0, 100]
+garbage_state    send ``value`` (default 1, 1..100) malformed state datagrams, kinds cycled
+mocap_dropout    omit the body (a drone's, or a *target's* if ``drone`` names a target; all
+                 bodies if None) from MocapFrames for ``value`` s (0 cancels, <= 3600)
+clear            undo every fault of the drone(s) (and every mocap dropout if drone is None)
+===============  =====================================================================
+
+A bad request (not JSON, unknown field or action, bad id, unknown drone, value missing or out of
+range) gets ``FaultReply(ok=False, error=...)``; nothing is changed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Annotated, Any, Final, Literal
+
+import msgspec
+import numpy as np
+import zenoh
+
+from groundstation import bus, keys
+from groundstation import messages as m
+from groundstation.errors import ConfigError, GroundStationError
+from groundstation.scenario import Scenario, load_scenario
+from sim_backend.fake_tello import FakeTelloFleet
+from sim_backend.tello_model import TelloModelParams
+from sim_backend.world import TargetField
+
+__all__ = [
+    "FAULT_ACTIONS",
+    "PROCESS_NAME",
+    "FaultReply",
+    "FaultRequest",
+    "SimBackend",
+    "SimWorld",
+    "build_parser",
+    "bus_config_from_args",
+    "fault_key",
+    "main",
+    "request_fault",
+]
+
+log = logging.getLogger("sim_backend")
+
+PROCESS_NAME: Final = "sim_backend"
+"""Liveliness token name and ``src`` of every message this process publishes."""
+
+MAX_FAULT_PAYLOAD: Final = 4096
+"""Fault requests larger than this (bytes) are refused before parsing."""
+
+GARBAGE_KINDS: Final = ("binary", "missing_keys", "bad_values", "truncated")
+
+FAULT_ACTIONS: Final = (
+    "mute",
+    "unmute",
+    "reply_delay",
+    "reply_error",
+    "loss",
+    "jitter",
+    "battery",
+    "garbage_state",
+    "mocap_dropout",
+    "clear",
+)
+FaultAction = Literal[
+    "mute",
+    "unmute",
+    "reply_delay",
+    "reply_error",
+    "loss",
+    "jitter",
+    "battery",
+    "garbage_state",
+    "mocap_dropout",
+    "clear",
+]
+
+
+def fault_key(fleet: str) -> str:
+    """``gs/<fleet>/sim/fault``: queryable of the sim backend; FaultRequest in, FaultReply out."""
+    return f"{keys.PREFIX}/{keys.check_id(fleet, 'fleet')}/sim/fault"
+
+
+# ---------------------------------------------------------------------------------------------
+# Fault request / reply (JSON, strict)
+# ---------------------------------------------------------------------------------------------
+
+
+class FaultRequest(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """One fault to inject. JSON: ``{"action": "mute", "drone": "tello2", "value": null}``."""
+
+    action: FaultAction
+    drone: Annotated[str, msgspec.Meta(pattern=m.ID_PATTERN)] | None = None
+    """Drone id (for mocap_dropout also a target id); None: every drone."""
+    value: float | None = None
+    """The action's parameter (see the module docstring); units s, %, probability or count."""
+
+
+class FaultReply(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """The backend's answer to a FaultRequest."""
+
+    ok: bool
+    action: str = ""
+    drones: list[str] = []
+    """Ids the fault was applied to (drones, or bodies' owners for mocap_dropout)."""
+    error: str = ""
+    """Empty when ok; else why nothing was changed."""
+
+
+_FAULT_DECODER: Final = msgspec.json.Decoder(FaultRequest)
+_REPLY_DECODER: Final = msgspec.json.Decoder(FaultReply)
+_ENCODER: Final = msgspec.json.Encoder()
+
+
+def decode_fault_request(data: bytes) -> FaultRequest | str:
+    """The request, or a short reason why it is refused. Never raises."""
+    if len(data) > MAX_FAULT_PAYLOAD:
+        return f"payload of {len(data)} bytes > {MAX_FAULT_PAYLOAD}"
+    try:
+        req = _FAULT_DECODER.decode(data)
+    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+        return f"invalid fault request: {str(exc)[:160]}"
+    except Exception as exc:  # pragma: no cover - msgspec raises only the above
+        return f"invalid fault request: {exc!r}"[:200]
+    if req.value is not None and not math.isfinite(req.value):
+        return "value must be a finite number"
+    return req
+
+
+def request_fault(
+    session: zenoh.Session,
+    fleet: str,
+    action: str,
+    drone: str | None = None,
+    value: float | None = None,
+    *,
+    timeout_s: float = 3.0,
+) -> FaultReply | None:
+    """Send one fault request to the backend of `fleet`; the reply, or None (no answer)."""
+    payload = _ENCODER.encode({"action": action, "drone": drone, "value": value})
+    try:
+        replies = session.get(fault_key(fleet), payload=payload, timeout=timeout_s)
+        for reply in replies:
+            ok = reply.ok
+            if ok is None:
+                continue
+            try:
+                return _REPLY_DECODER.decode(ok.payload.to_bytes())
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                log.warning("invalid fault reply")
+    except zenoh.ZError as exc:
+        log.warning("fault query failed: %s", exc)
+    return None
+
+
+# ---------------------------------------------------------------------------------------------
+# The world
+# ---------------------------------------------------------------------------------------------
+
+
+def _yaw_quaternion(tello_yaw_deg: float) -> m.Quaternion:
+    """World ← body (FLU body: x forward) for a Tello yaw (clockwise, 0 = world +y)."""
+    theta = math.radians(90.0 - tello_yaw_deg)  # ENU heading, counter-clockwise from +x
+    return m.Quaternion(w=math.cos(theta / 2.0), x=0.0, y=0.0, z=math.sin(theta / 2.0))
+
+
+def _vec(v: Sequence[float] | np.ndarray) -> m.Vec3:
+    return m.Vec3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+
+class SimWorld:
+    """Fake Tello fleet + targets + obstacles on one simulated clock. Not thread-safe except the
+    fault switches (:meth:`apply_fault` may be called from any thread).
+
+    Time is explicit: :meth:`advance_to` steps physics to simulated time `t` (s since start).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        seed: int = 0,
+        base_octet: int = 11,
+        state_port: int = 8890,
+        clock: Any = time.monotonic,
+    ) -> None:
+        self.scenario = scenario
+        v = scenario.vehicle
+        self.params = TelloModelParams(tau_s=v.lag_s, max_speed_mps=v.max_speed_mps)
+        self.drone_ids = [d.id for d in scenario.drones]
+        self.drone_bodies = [d.body_name for d in scenario.drones]
+        self.target_ids = [t.id for t in scenario.targets]
+        self.target_bodies = [t.body_name for t in scenario.targets]
+        starts = [(float(d.position[0]), float(d.position[1]), 0.0) for d in scenario.drones]
+        self.fleet = FakeTelloFleet(
+            len(scenario.drones),
+            base_ip_last_octet=base_octet,
+            start_positions=starts,
+            state_target=("127.0.0.1", state_port),
+            params=self.params,
+            seed=seed,
+            clock=clock,
+        )
+        tm = scenario.target_model
+        state = np.array(
+            [[*t.position, *t.velocity] for t in scenario.targets], dtype=float
+        ).reshape(-1, 4)
+        self._base_accel_variance = float(tm.accel_variance)
+        self.targets = TargetField(
+            state=state,
+            accel_variance=self._base_accel_variance,
+            speed_limit_mps=tm.speed_limit_mps,
+            arena=tuple(tm.arena) if tm.arena is not None else None,
+            wall_margin_m=tm.wall_margin_m,
+            wall_accel_mps2=tm.wall_accel_mps2,
+            min_spacing_m=tm.min_spacing_m,
+        )
+        self.rng = np.random.default_rng(seed)
+        self.t = 0.0
+        """Simulated time, s since start."""
+        self.steps = 0
+        self._dropout_lock = threading.Lock()
+        self._dropout_until: dict[str, float] = {}  # body -> simulated time
+        self._dropout_all_until = -math.inf
+        self._garbage_k = 0
+        self._by_drone = {d: self.fleet[i] for i, d in enumerate(self.drone_ids)}
+        self._drone_body = dict(zip(self.drone_ids, self.drone_bodies, strict=True))
+        self._target_body = dict(zip(self.target_ids, self.target_bodies, strict=True))
+
+    @property
+    def ips(self) -> list[str]:
+        return self.fleet.ips
+
+    def start(self) -> SimWorld:
+        self.fleet.start()
+        return self
+
+    def close(self) -> None:
+        self.fleet.close()
+
+    def __enter__(self) -> SimWorld:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- physics ---------------------------------------------------------------------------
+    def advance_to(self, t: float, max_step_s: float = 0.05) -> None:
+        """Step drones and targets from the current simulated time to `t` (no-op if not later).
+
+        Steps longer than `max_step_s` are split. The targets keep the scenario's velocity
+        diffusion per second: their per-step acceleration variance is
+        ``accel_variance * dt_s / h`` for a step of h seconds.
+        """
+        remaining = t - self.t
+        if remaining < 1e-9:
+            return
+        n = max(1, math.ceil(remaining / max_step_s - 1e-9))
+        h = remaining / n
+        for _ in range(n):
+            self.fleet.step(h)
+            self.targets.accel_variance = self._base_accel_variance * self.scenario.dt_s / h
+            self.targets.step(h, self.rng)
+            self.steps += 1
+        self.t = t
+
+    # ---- sampling ----------------------------------------------------------------------------
+    def mocap_bodies(self) -> list[m.BodyState]:
+        """Every body not in a mocap dropout: drones at their model pose, targets at (x, y, 0)."""
+        with self._dropout_lock:
+            if self.t < self._dropout_all_until:
+                return []
+            hidden = {b for b, until in self._dropout_until.items() if self.t < until}
+        out: list[m.BodyState] = []
+        for body, fake in zip(self.drone_bodies, self.fleet, strict=True):
+            if body in hidden:
+                continue
+            with fake.locked():
+                p = fake.model.position
+                yaw = fake.model.yaw_deg
+            out.append(m.BodyState(name=body, position=_vec(p), orientation=_yaw_quaternion(yaw)))
+        for body, xy in zip(self.target_bodies, self.targets.xy, strict=True):
+            if body in hidden:
+                continue
+            out.append(
+                m.BodyState(name=body, position=m.Vec3(x=float(xy[0]), y=float(xy[1]), z=0.0))
+            )
+        return out
+
+    def truth(self, frame: int) -> m.SimTruth:
+        drones = []
+        for drone, fake in zip(self.drone_ids, self.fleet, strict=True):
+            with fake.locked():
+                md = fake.model
+                applied = sum(fake.applied.values()) - fake.applied["rc"]
+                drones.append(
+                    m.SimDrone(
+                        drone=drone,
+                        position=_vec(md.position),
+                        velocity=_vec(md.velocity),
+                        phase=md.phase.value,
+                        battery_pct=float(md.battery_pct),
+                        emergency_stopped=md.emergency_stopped,
+                        commands_applied=int(applied),
+                    )
+                )
+        targets = [
+            m.BodyState(name=body, position=m.Vec3(x=float(xy[0]), y=float(xy[1]), z=0.0))
+            for body, xy in zip(self.target_bodies, self.targets.xy, strict=True)
+        ]
+        return m.SimTruth(frame=frame, drones=drones, targets=targets)
+
+    # ---- faults --------------------------------------------------------------------------------
+    def apply_fault(self, req: FaultRequest) -> FaultReply:
+        """Apply one fault (any thread). Validates everything before changing anything."""
+        action, value = req.action, req.value
+        if action == "mocap_dropout":
+            return self._mocap_dropout(req)
+        if req.drone is None:
+            names = list(self.drone_ids)
+        elif req.drone in self._by_drone:
+            names = [req.drone]
+        else:
+            return FaultReply(ok=False, action=action, error=f"unknown drone {req.drone!r}")
+
+        def bad(text: str) -> FaultReply:
+            return FaultReply(ok=False, action=action, error=text)
+
+        if action in ("reply_delay", "loss", "jitter", "battery") and value is None:
+            return bad(f"{action} needs a value")
+        if action == "reply_delay" and not 0.0 <= value <= 60.0:  # type: ignore[operator]
+            return bad("reply_delay value must be in [0, 60] s")
+        if action == "loss" and not 0.0 <= value <= 1.0:  # type: ignore[operator]
+            return bad("loss value must be a probability in [0, 1]")
+        if action == "jitter" and not 0.0 <= value <= 10.0:  # type: ignore[operator]
+            return bad("jitter value must be in [0, 10] s")
+        if action == "battery" and not 0.0 <= value <= 100.0:  # type: ignore[operator]
+            return bad("battery value must be in [0, 100] %")
+        count = 1
+        if action == "garbage_state":
+            if value is not None and (value != int(value) or not 1 <= value <= 100):
+                return bad("garbage_state value must be a whole count in 1..100")
+            count = 1 if value is None else int(value)
+        for name in names:
+            fake = self._by_drone[name]
+            if action == "mute":
+                fake.mute = True
+            elif action == "unmute":
+                fake.mute = False
+            elif action == "reply_delay":
+                fake.reply_delay_s = float(value)  # type: ignore[arg-type]
+            elif action == "reply_error":
+                fake.reply_error = value is None or value != 0.0
+            elif action == "loss":
+                fake.loss = float(value)  # type: ignore[arg-type]
+            elif action == "jitter":
+                fake.jitter_s = float(value)  # type: ignore[arg-type]
+            elif action == "battery":
+                with fake.locked():
+                    fake.model.set_battery(float(value))  # type: ignore[arg-type]
+            elif action == "garbage_state":
+                for _ in range(count):
+                    kind = GARBAGE_KINDS[self._garbage_k % len(GARBAGE_KINDS)]
+                    self._garbage_k += 1
+                    fake.send_garbage_state(kind)
+            elif action == "clear":
+                fake.mute = False
+                fake.reply_delay_s = 0.0
+                fake.reply_error = False
+                fake.loss = 0.0
+                fake.jitter_s = 0.0
+                with self._dropout_lock:
+                    self._dropout_until.pop(self._drone_body[name], None)
+        if action == "clear" and req.drone is None:
+            with self._dropout_lock:
+                self._dropout_until.clear()
+                self._dropout_all_until = -math.inf
+        return FaultReply(ok=True, action=action, drones=names)
+
+    def _mocap_dropout(self, req: FaultRequest) -> FaultReply:
+        value = req.value
+        if value is None or not 0.0 <= value <= 3600.0:
+            return FaultReply(
+                ok=False, action=req.action, error="mocap_dropout needs a value in [0, 3600] s"
+            )
+        with self._dropout_lock:
+            until = self.t + value
+            if req.drone is None:
+                self._dropout_all_until = until
+                if value == 0.0:
+                    self._dropout_until.clear()
+                return FaultReply(ok=True, action=req.action, drones=[*self.drone_ids])
+            body = self._drone_body.get(req.drone) or self._target_body.get(req.drone)
+            if body is None:
+                return FaultReply(
+                    ok=False, action=req.action, error=f"unknown drone or target {req.drone!r}"
+                )
+            self._dropout_until[body] = until
+        return FaultReply(ok=True, action=req.action, drones=[req.drone])
+
+
+# ---------------------------------------------------------------------------------------------
+# The process
+# ---------------------------------------------------------------------------------------------
+
+
+class SimBackend:
+    """The world on the bus: publishers, fault queryable, liveliness, real-time loop."""
+
+    def __init__(
+        self,
+        world: SimWorld,
+        session: zenoh.Session,
+        *,
+        fleet: str,
+        physics_hz: float = 100.0,
+        mocap_hz: float = 50.0,
+        truth_hz: float = 20.0,
+    ) -> None:
+        for name, rate in (("physics-hz", physics_hz), ("mocap-hz", mocap_hz)):
+            if not (math.isfinite(rate) and 0 < rate <= 2000):
+                raise ConfigError(name, f"must be in (0, 2000] Hz, got {rate}")
+        if not (math.isfinite(truth_hz) and 0 <= truth_hz <= 200):
+            raise ConfigError("truth-hz", f"must be in [0, 200] Hz, got {truth_hz}")
+        self.world = world
+        self.session = session
+        self.fleet_name = fleet
+        self.physics_period = 1.0 / physics_hz
+        self.mocap_period = 1.0 / mocap_hz
+        self.truth_period = 1.0 / truth_hz if truth_hz > 0 else math.inf
+        self.frames_published = 0
+        self.truth_published = 0
+        self.overruns = 0
+        """Times the loop fell more than `max_lag_s` behind and skipped ahead."""
+        self.max_lag_s = 0.25
+        self.fault_requests = 0
+        self.fault_errors = 0
+        self._sample_wall = 0.0
+        self._mocap_pub = bus.Publisher(
+            session,
+            keys.sim_mocap(fleet),
+            m.MocapFrame,
+            src=PROCESS_NAME,
+            clock=lambda: self._sample_wall,
+            express=True,
+        )
+        self._truth_pub = bus.Publisher(
+            session, keys.sim_truth(fleet), m.SimTruth, src=PROCESS_NAME
+        )
+        self._token = bus.declare_alive(session, keys.alive(fleet, PROCESS_NAME))
+        self._fault_key = fault_key(fleet)
+        self._queryable = session.declare_queryable(self._fault_key, self._on_fault_query)
+
+    # ---- faults over the bus ---------------------------------------------------------------------
+    def _on_fault_query(self, query: zenoh.Query) -> None:
+        # Zenoh thread: applying a fault only flips switches under short locks.
+        try:
+            self.fault_requests += 1
+            payload = query.payload
+            data = payload.to_bytes() if payload is not None else b""
+            req = decode_fault_request(data)
+            if isinstance(req, str):
+                reply = FaultReply(ok=False, error=req)
+            else:
+                reply = self.world.apply_fault(req)
+            if not reply.ok:
+                self.fault_errors += 1
+                log.warning("fault request refused: %s", reply.error)
+            else:
+                log.info(
+                    "fault %s applied to %s (value %s)",
+                    reply.action,
+                    reply.drones,
+                    None if isinstance(req, str) else req.value,
+                )
+            query.reply(self._fault_key, _ENCODER.encode(reply))
+        except Exception:
+            log.exception("answering a fault query failed")
+        finally:
+            with contextlib.suppress(Exception):
+                query.drop()
+
+    # ---- loop -----------------------------------------------------------------------------------
+    def _t_truth(self, k: int) -> float:
+        return k * self.truth_period if self.truth_period < math.inf else math.inf
+
+    def run(self, stop: threading.Event) -> None:
+        """Real-time loop on absolute deadlines until `stop` is set."""
+        world = self.world
+        t0 = time.monotonic()
+        wall_offset = time.time() - time.monotonic()  # wall = monotonic + offset
+        k_phys, k_mocap, k_truth = 1, 0, 0
+        frame = 0
+        while not stop.is_set():
+            t_next = min(
+                k_phys * self.physics_period, k_mocap * self.mocap_period, self._t_truth(k_truth)
+            )
+            wait = t0 + t_next - time.monotonic()
+            if wait > 0 and stop.wait(wait):
+                break
+            now = time.monotonic() - t0
+            if now - t_next > self.max_lag_s:  # stalled (suspended, overloaded): skip ahead
+                self.overruns += 1
+                log.warning("sim loop %.3f s behind; skipping ahead", now - t_next)
+                world.advance_to(now)
+                k_phys = math.floor(now / self.physics_period) + 1
+                k_mocap = math.ceil(now / self.mocap_period)
+                k_truth = math.ceil(now / self.truth_period) if self.truth_period < math.inf else 0
+                continue
+            # Every due event, in time order (ties: physics, then mocap, then truth).
+            while True:
+                t_phys = k_phys * self.physics_period
+                t_mocap = k_mocap * self.mocap_period
+                t_ev = min(t_phys, t_mocap, self._t_truth(k_truth))
+                if t_ev > now:
+                    break
+                world.advance_to(t_ev)
+                if t_ev == t_phys:
+                    k_phys += 1
+                elif t_ev == t_mocap:
+                    k_mocap += 1
+                    self._sample_wall = t0 + t_ev + wall_offset
+                    if self._mocap_pub.put(m.MocapFrame(frame=frame, bodies=world.mocap_bodies())):
+                        self.frames_published += 1
+                    frame += 1
+                else:
+                    k_truth += 1
+                    if self._truth_pub.put(world.truth(frame)):
+                        self.truth_published += 1
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._queryable.undeclare()
+        self._mocap_pub.close()
+        self._truth_pub.close()
+        with contextlib.suppress(Exception):
+            self._token.undeclare()
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------------
+
+
+def add_bus_arguments(ap: argparse.ArgumentParser) -> None:
+    """``--connect`` (repeatable) and ``--bus-mode``; defaults from the mission's [bus]."""
+    ap.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint: the hub (peer mode) or router (client mode), e.g. "
+        "tcp/127.0.0.1:7447; repeatable (default: the mission's [bus])",
+    )
+    ap.add_argument(
+        "--bus-mode", choices=("peer", "client"), help="default: the mission's bus.mode"
+    )
+
+
+def bus_config_from_args(args: argparse.Namespace, scenario: Scenario) -> bus.BusConfig:
+    """The BusConfig the CLI asks for (ConfigError on a bad endpoint)."""
+    mode = args.bus_mode or scenario.bus.mode
+    connect = list(args.connect) or list(scenario.bus.connect)
+    if mode == "client":
+        return bus.BusConfig.client(connect, prefix="--connect")
+    if not connect:
+        return bus.BusConfig.peer(scenario.bus.hub_port, prefix="--connect")
+    return bus.BusConfig(
+        mode="peer", connect=connect, listen=[bus.LOOPBACK_ANY_PORT], prefix="--connect"
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m sim_backend.backend",
+        description="Sim backend: fake Tellos over UDP, moving targets, simulated mocap on Zenoh.",
+    )
+    ap.add_argument("--mission", required=True, help="mission TOML file or scenario name")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override (repeatable)"
+    )
+    add_bus_arguments(ap)
+    ap.add_argument("--fleet", help="key prefix gs/<fleet>/ (default: mission.fleet)")
+    ap.add_argument("--seed", type=int, default=0, help="RNG seed of targets and fakes")
+    ap.add_argument(
+        "--base-octet", type=int, default=11, help="fake Tello i binds 127.0.0.(N+i):8889"
+    )
+    ap.add_argument("--state-port", type=int, default=8890, help="fakes send state to 127.0.0.1:P")
+    ap.add_argument("--physics-hz", type=float, default=100.0)
+    ap.add_argument("--mocap-hz", type=float, default=None, help="default: mission.mocap_rate_hz")
+    ap.add_argument("--truth-hz", type=float, default=20.0, help="SimTruth rate (0: off)")
+    ap.add_argument("--log-level", default="WARNING", help="Python logging level")
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
+        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
+        stream=sys.stderr,
+    )
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        scenario = load_scenario(args.mission, args.set)
+        fleet = keys.check_id(args.fleet or scenario.mission.fleet, "--fleet")
+        n = len(scenario.drones)
+        if not 1 <= args.base_octet <= 254 - n + 1:
+            raise ConfigError("--base-octet", f"127.0.0.{args.base_octet}+{n - 1} leaves 127/8")
+        if not 1 <= args.state_port <= 65535:
+            raise ConfigError("--state-port", "must be a UDP port 1..65535")
+        cfg = bus_config_from_args(args, scenario)
+        mocap_hz = args.mocap_hz or scenario.mission.mocap_rate_hz
+    except ConfigError as exc:
+        print(f"sim_backend: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        world = SimWorld(
+            scenario, seed=args.seed, base_octet=args.base_octet, state_port=args.state_port
+        )
+    except OSError as exc:
+        print(f"sim_backend: error: cannot bind the fake Tellos: {exc}", file=sys.stderr)
+        return 1
+    try:
+        with world, bus.open_session(cfg) as session:
+            backend = SimBackend(
+                world,
+                session,
+                fleet=fleet,
+                physics_hz=args.physics_hz,
+                mocap_hz=mocap_hz,
+                truth_hz=args.truth_hz,
+            )
+            try:
+                ips = world.ips
+                span = ips[0] if len(ips) == 1 else f"{ips[0]}-{ips[-1].rsplit('.', 1)[1]}"
+                print(
+                    f"sim_backend ready: {len(ips)} fake Tellos on {span}, fleet {fleet}, "
+                    f"mocap {mocap_hz:g} Hz, state to 127.0.0.1:{args.state_port}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                backend.run(stop)
+            finally:
+                backend.close()
+            log.info(
+                "sim_backend stopping: %d frames, %d truth, %d overruns, %d fault requests",
+                backend.frames_published,
+                backend.truth_published,
+                backend.overruns,
+                backend.fault_requests,
+            )
+    except ConfigError as exc:
+        print(f"sim_backend: error: {exc}", file=sys.stderr)
+        return 2
+    except GroundStationError as exc:  # BusError
+        print(f"sim_backend: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,146 @@
+"""The Tello driver process logic on the bus, against fake Tellos over real UDP."""
+
+import threading
+import time
+import uuid
+
+import pytest
+
+from drivers.tello.node import TelloDriverNode
+from drivers.tello.watchdog import SetpointWatchdog
+from groundstation import bus, keys
+from groundstation import messages as m
+from groundstation.launcher import free_port
+from groundstation.scenario import load_scenario
+from sim_backend.fake_tello import FakeTelloFleet
+from sim_backend.tello_model import Phase
+
+FLEET = "nodetest"
+BASE = 191  # 127.0.0.191.. : no other test uses these
+
+
+def wait_until(pred, timeout_s: float, poll_s: float = 0.02) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(poll_s)
+    return pred()
+
+
+@pytest.fixture
+def rig():
+    mission = load_scenario("paper-experiment")
+    state_port = free_port(2)  # SOCK_DGRAM
+    hub = free_port()
+    addresses = {d.id: f"127.0.0.{BASE + i}" for i, d in enumerate(mission.drones[:2])}
+    stop = threading.Event()
+    with (
+        FakeTelloFleet(2, base_ip_last_octet=BASE, state_target=("127.0.0.1", state_port)) as fleet,
+        bus.open_session(bus.BusConfig.hub(hub)) as session,
+    ):
+        phys = threading.Thread(target=fleet.run, args=(stop,), daemon=True)
+        phys.start()
+        node = TelloDriverNode(
+            mission,
+            addresses,
+            session,
+            fleet=FLEET,
+            link_kwargs={"state_port": state_port, "command_port": 0},
+        )
+        node.start()
+        loop = threading.Thread(target=node.run, args=(stop,), daemon=True)
+        loop.start()
+        try:
+            yield fleet, session, node, list(addresses)
+        finally:
+            stop.set()
+            loop.join(2)
+            node.close()
+            phys.join(2)
+
+
+def command(session, drone, action, timeout_s=10.0):
+    req = bus.Requester(
+        session,
+        keys.command(FLEET, drone),
+        m.DroneCommand,
+        m.CommandAck,
+        src="test",
+        timeout_s=timeout_s,
+    )
+    return req.request(m.DroneCommand(drone=drone, action=action, request_id=uuid.uuid4().hex[:8]))
+
+
+def test_takeoff_follow_setpoints_and_latency(rig):
+    fleet, session, _node, drones = rig
+    d = drones[0]
+    assert command(session, d, "connect").ok
+    ack = command(session, d, "takeoff")
+    assert ack.ok and ack.rtt_ms > 0
+    assert fleet[0].model.phase == Phase.FLYING
+    pub = bus.Publisher(session, keys.setpoint(FLEET, d), m.VelocitySetpoint, src="test")
+    telemetry = []
+    sub = bus.subscribe(session, keys.telemetry(FLEET, d), m.DroneTelemetry, telemetry.append)
+    x0 = fleet[0].model.position[0]
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline:  # a 20 Hz executive sending +x at 0.5 m/s
+        pub.put(m.VelocitySetpoint(drone=d, vx=0.5, vy=0.0, vz=0.0, source_stamp=time.time()))
+        time.sleep(0.05)
+    assert fleet[0].model.position[0] - x0 > 0.4
+    assert wait_until(lambda: any(t.latency_ms_p99 is not None for t in telemetry), 1.0)
+    last = [t for t in telemetry if t.latency_ms_p50 is not None][-1]
+    assert 0 <= last.latency_ms_p50 < 60 and last.rc_rate_hz >= 15
+    assert last.flying and last.link_state == "ok" and last.battery_pct > 0
+    sub.close()
+
+
+def test_watchdog_hovers_then_lands_when_setpoints_stop(rig):
+    fleet, session, _node, drones = rig
+    d = drones[1]
+    assert command(session, d, "connect").ok and command(session, d, "takeoff").ok
+    pub = bus.Publisher(session, keys.setpoint(FLEET, d), m.VelocitySetpoint, src="test")
+    for _ in range(10):
+        pub.put(m.VelocitySetpoint(drone=d, vx=0.0, vy=0.6, vz=0.0, source_stamp=time.time()))
+        time.sleep(0.05)
+    stopped = time.monotonic()
+    model = fleet[1].model
+    hw = SetpointWatchdog()
+    # Hover: velocity decays to ~0 soon after hover_after_s (first-order lag 0.25 s).
+    assert wait_until(lambda: abs(model.velocity[1]) < 0.1, hw.hover_after_s + 1.0)
+    assert time.monotonic() - stopped < hw.hover_after_s + 1.0
+    assert wait_until(lambda: model.phase in (Phase.LANDING, Phase.GROUNDED), hw.land_after_s + 1.0)
+    assert time.monotonic() - stopped < hw.land_after_s + 1.0
+
+
+def test_emergency_is_not_held_up_by_a_takeoff(rig):
+    fleet, session, _node, drones = rig
+    d = drones[0]
+    assert command(session, d, "connect").ok
+    result = {}
+    t = threading.Thread(
+        target=lambda: result.setdefault("takeoff", command(session, d, "takeoff"))
+    )
+    t.start()
+    assert wait_until(lambda: fleet[0].model.phase == Phase.TAKING_OFF, 2.0)
+    t0 = time.monotonic()
+    ack = command(session, d, "emergency")
+    assert ack is not None and ack.ok
+    assert time.monotonic() - t0 < 1.0
+    assert fleet[0].model.emergency_stopped
+    t.join(25)
+
+
+def test_unknown_drone_command_is_refused(rig):
+    _, session, node, drones = rig
+    req = bus.Requester(
+        session,
+        keys.command(FLEET, drones[0]),
+        m.DroneCommand,
+        m.CommandAck,
+        src="test",
+        timeout_s=3,
+    )
+    ack = node._on_command(m.DroneCommand(drone="ghost", action="takeoff", request_id="x1"))
+    assert not ack.ok and "unknown" in ack.error
+    assert req.wait_for_server(3)
