@@ -56,6 +56,7 @@ __all__ = [
     "pose",
     "range_scan",
     "setpoint",
+    "sim_fault",
     "sim_mocap",
     "sim_truth",
     "telemetry",
@@ -120,9 +121,14 @@ def sim_mocap(fleet: str) -> str:
 
 
 def sim_truth(fleet: str) -> str:
-    """``gs/<fleet>/sim/truth`` (MocapFrame): ground truth of the simulated world, for tests and
-    reports only; never read by the flight path."""
+    """``gs/<fleet>/sim/truth`` (SimTruth): ground truth of the simulated world, for tests,
+    reports and the UI's truth markers only; never read by the flight path."""
     return f"{_root(fleet)}/sim/truth"
+
+
+def sim_fault(fleet: str) -> str:
+    """``gs/<fleet>/sim/fault``: queryable of the sim backend's fault injection (dry run only)."""
+    return f"{_root(fleet)}/sim/fault"
 
 
 def operator_command(fleet: str) -> str:

@@ -156,7 +156,10 @@ class LiveSystem:
         if o.dry_run:
             tello += ["--loopback-base", str(o.base_octet)]
         kids.append(self._child("tello_driver", "drivers.tello", *tello))
-        kids.append(self._child("mocap", "drivers.mocap", "--seed", str(o.seed)))
+        mocap = ["--seed", str(o.seed)]
+        if o.dry_run:
+            mocap += ["--source", "sim"]  # the sim backend stands in for Vicon
+        kids.append(self._child("mocap", "drivers.mocap", *mocap))
         ex = ["--seed", str(o.seed)]
         if o.auto:
             ex.append("--auto")

@@ -331,6 +331,7 @@ class DroneTelemetry(Message, frozen=True, kw_only=True, tag="telemetry"):
     flying: bool = False
     """True between a successful takeoff and landing."""
     link_state: LinkState = "ok"
+    """``ok``, ``stale`` (state packets late) or ``lost``."""
     setpoint_age_s: NonNeg | None = None
     """Age of the newest setpoint the driver holds for this drone, s (None: none yet)."""
     rc_rate_hz: NonNeg = 0.0
@@ -343,7 +344,6 @@ class DroneTelemetry(Message, frozen=True, kw_only=True, tag="telemetry"):
     """Active failsafe step of the driver ("" none, "hover", "land", "emergency")."""
     latency_samples_ms: Annotated[list[NonNeg], msgspec.Meta(max_length=MAX_RANGE_SAMPLES)] = []
     """Latency samples (mocap sample -> rc leaving) since the previous telemetry, ms."""
-    """``ok``, ``stale`` (state packets late) or ``lost``."""
     counters: LinkCounters = LinkCounters()
 
 
@@ -497,6 +497,10 @@ class SimDrone(msgspec.Struct, frozen=True, kw_only=True):
     emergency_stopped: bool = False
     commands_applied: Count = 0
     """SDK commands the fake drone has applied (rc excluded)."""
+    takeoffs: Count = 0
+    """Climbs the fake drone started (a repeated takeoff while up applies nothing)."""
+    landings: Count = 0
+    """Descents it started (commanded or by itself)."""
 
 
 class SimTruth(Message, frozen=True, kw_only=True, tag="sim_truth"):

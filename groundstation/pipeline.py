@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from groundstation.algorithms.cbaa import NO_TARGET, CbaaParams, CbaaResult, cbaa_two_per_target
-from groundstation.algorithms.dtse import DtseParams, RangeFrame, TargetEstimator
+from groundstation.algorithms.dtse import MAX_POSITION_M, DtseParams, RangeFrame, TargetEstimator
 from groundstation.algorithms.encirclement import (
     EncirclementParams,
     Forces,
@@ -21,7 +21,12 @@ from groundstation.algorithms.encirclement import (
     preset_shape,
     velocity_setpoint,
 )
-from groundstation.algorithms.safety import PathModel, SafetyReport, separation_filter
+from groundstation.algorithms.safety import (
+    PathModel,
+    SafetyReport,
+    geofence_filter,
+    separation_filter,
+)
 
 
 @dataclass
@@ -30,6 +35,7 @@ class StepOutput:
     velocity_setpoint: np.ndarray  # (N, 3) m/s after limits and the filter
     forces: Forces  # the paper's pseudo-forces, before the filter
     safety: SafetyReport
+    fence_breach: np.ndarray  # (N,) drones outside the geofence: land them
 
 
 class EncirclementPipeline:
@@ -48,6 +54,8 @@ class EncirclementPipeline:
         path_model: PathModel = "double_integrator",
         lookahead_s: float = 1.0,
         separation_margin_m: float = 0.05,
+        geofence: tuple[float, float, float, float, float, float] | None = None,
+        fence_margin_m: float = 0.3,
     ) -> None:
         self.n_drones = n_drones
         self.n_targets = n_targets
@@ -58,6 +66,8 @@ class EncirclementPipeline:
         self.path_model = path_model
         self.lookahead_s = lookahead_s  # velocity vehicles: how far ahead the filter looks
         self.margin_m = separation_margin_m
+        self.geofence = geofence
+        self.fence_margin_m = fence_margin_m
         self.estimator = TargetEstimator(n_targets, dtse)
         self.pairs = np.full((n_targets, 2), NO_TARGET, dtype=int)
         self.target_of = np.full(n_drones, NO_TARGET, dtype=int)
@@ -111,10 +121,26 @@ class EncirclementPipeline:
         obstacle_xy: np.ndarray,
         obstacle_radius: np.ndarray,
     ) -> StepOutput:
-        """Estimate every target from `frame`, then compute u and the velocity setpoint."""
+        """Estimate every target from `frame`, then compute u and the velocity setpoint.
+
+        A drone whose position or velocity is not plausible data (non-finite, beyond 100 km or
+        1 km/s) takes no part in this step and gets a zero setpoint.
+        """
+        with np.errstate(invalid="ignore", over="ignore"):
+            sane = np.all(np.abs(drone_pos) <= MAX_POSITION_M, axis=1) & np.all(
+                np.abs(drone_vel) <= 1e3, axis=1
+            )
+        drone_pos = np.where(sane[:, None], drone_pos, 0.0)
+        drone_vel = np.where(sane[:, None], drone_vel, 0.0)
+        if not sane.all():
+            frame = RangeFrame(
+                samples=frame.samples,
+                drone_xy=np.where(sane[:, None], frame.drone_xy, np.nan),
+                q=frame.q,
+            )
         self.estimator.step(dt_s, frame, self.pairs)
         est = self.estimator
-        target_of = np.where(self.available, self.target_of, NO_TARGET)
+        target_of = np.where(self.available & sane, self.target_of, NO_TARGET)
         # A lost track is not chased: its pair circles the last measured position.
         lost = est.lost
         target_xy = np.where(lost[:, None], est.hold_xy, est.eta[:, :2])
@@ -174,6 +200,11 @@ class EncirclementPipeline:
             )
             v_sp = limit_horizontal(v_sp, self.limits.max_speed_mps)
             u = forces.u
-        v_sp[~self.available] = 0.0
+        breach = np.zeros(self.n_drones, dtype=bool)
+        if self.geofence is not None:
+            v_sp, breach = geofence_filter(
+                drone_pos, v_sp, max(self.lookahead_s, dt_s), self.geofence, self.fence_margin_m
+            )
+        v_sp[~self.available | ~sane] = 0.0
         self._last_setpoint = v_sp
-        return StepOutput(u, v_sp, forces, safety)
+        return StepOutput(u, v_sp, forces, safety, breach)

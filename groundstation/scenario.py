@@ -142,6 +142,26 @@ class BusSpec(_Strict):
     hub_port: Annotated[int, msgspec.Meta(ge=0, le=65535)] = 7447  # peer mode: launcher's port
 
 
+class SafetySpec(_Strict):
+    """Failsafe thresholds of the live system (warn -> hold -> land -> emergency)."""
+
+    min_takeoff_battery_pct: Annotated[float, msgspec.Meta(ge=0, le=100)] = 30.0
+    warn_battery_pct: Annotated[float, msgspec.Meta(ge=0, le=100)] = 25.0
+    land_battery_pct: Annotated[float, msgspec.Meta(ge=0, le=100)] = 15.0
+    max_takeoff_temp_c: float = 85.0
+    warn_temp_c: float = 88.0
+    land_temp_c: float = 92.0
+    link_lost_s: Positive = 1.0  # drone state older than this: lost, target re-auctioned
+    mocap_hold_s: Positive = 0.1  # a drone's pose older than this: it holds position
+    mocap_land_s: Positive = 2.0  # older than this: it lands
+    max_pose_speed_mps: Positive = 10.0  # faster jumps between mocap frames are rejected
+    geofence: Annotated[list[float], msgspec.Meta(min_length=6, max_length=6)] | None = None
+    # [xmin, xmax, ymin, ymax, zmin, zmax] m; default: the target arena grown by 1.5 m, z 0..3
+    fence_margin_m: NonNegative = 0.3
+    preflight_max_rtt_ms: Positive = 500.0
+    preflight_min_mocap_hz: Positive = 20.0
+
+
 class Scenario(_Strict, kw_only=True):
     name: Ident
     description: str = ""
@@ -159,6 +179,17 @@ class Scenario(_Strict, kw_only=True):
     mission: MissionSpec = msgspec.field(default_factory=MissionSpec)
     mocap: MocapSpec = msgspec.field(default_factory=MocapSpec)
     bus: BusSpec = msgspec.field(default_factory=BusSpec)
+    safety: SafetySpec = msgspec.field(default_factory=SafetySpec)
+
+    def geofence(self) -> tuple[float, float, float, float, float, float] | None:
+        """The fence [xmin, xmax, ymin, ymax, zmin, zmax] (m), explicit or from the arena."""
+        if self.safety.geofence is not None:
+            return tuple(self.safety.geofence)  # type: ignore[return-value]
+        arena = self.target_model.arena
+        if arena is None:
+            return None
+        grow = 1.5
+        return (arena[0] - grow, arena[1] + grow, arena[2] - grow, arena[3] + grow, 0.0, 3.0)
 
     # Parameter objects for the algorithms.
     def cbaa_params(self) -> CbaaParams:
@@ -178,6 +209,7 @@ class Scenario(_Strict, kw_only=True):
             init_velocity_std_mps=e.init_velocity_std_mps,
             init_along_std_m=e.init_along_std_m,
             lost_after_s=e.lost_after_s,
+            q_period_s=self.dt_s,
             reinit_std_m=e.reinit_std_m,
         )
 
@@ -245,6 +277,12 @@ def _check_consistency(sc: Scenario) -> None:
     arena = sc.target_model.arena
     if arena is not None and not (arena[0] < arena[1] and arena[2] < arena[3]):
         raise ConfigError("target_model.arena", "must be [xmin, xmax, ymin, ymax] with min < max")
+    fence = sc.safety.geofence
+    if fence is not None and not all(fence[k] < fence[k + 1] for k in (0, 2, 4)):
+        raise ConfigError("safety.geofence", "must be [xmin, xmax, ymin, ymax, zmin, zmax]")
+    s = sc.safety
+    if not s.land_battery_pct <= s.warn_battery_pct <= s.min_takeoff_battery_pct:
+        raise ConfigError("safety.land_battery_pct", "need land <= warn <= min_takeoff battery")
 
 
 def parse_scenario(

@@ -80,6 +80,7 @@ __all__ = [
     "fault_key",
     "main",
     "request_fault",
+    "wait_for_fault_server",
 ]
 
 log = logging.getLogger("sim_backend")
@@ -120,7 +121,7 @@ FaultAction = Literal[
 
 def fault_key(fleet: str) -> str:
     """``gs/<fleet>/sim/fault``: queryable of the sim backend; FaultRequest in, FaultReply out."""
-    return f"{keys.PREFIX}/{keys.check_id(fleet, 'fleet')}/sim/fault"
+    return keys.sim_fault(fleet)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -193,6 +194,30 @@ def request_fault(
     except zenoh.ZError as exc:
         log.warning("fault query failed: %s", exc)
     return None
+
+
+def wait_for_fault_server(session: zenoh.Session, fleet: str, timeout_s: float = 5.0) -> bool:
+    """Wait until this session knows the backend's fault queryable (event-driven)."""
+    matched = threading.Event()
+
+    def on_status(st: Any) -> None:
+        if getattr(st, "matching", False):
+            matched.set()
+
+    querier = session.declare_querier(fault_key(fleet))
+    try:
+        listener = querier.declare_matching_listener(on_status)
+        try:
+            status: Any = querier.matching_status
+            if bool(getattr(status, "matching", status)):
+                return True
+            return matched.wait(timeout_s)
+        finally:
+            with contextlib.suppress(Exception):
+                listener.undeclare()
+    finally:
+        with contextlib.suppress(Exception):
+            querier.undeclare()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -344,6 +369,8 @@ class SimWorld:
                         battery_pct=float(md.battery_pct),
                         emergency_stopped=md.emergency_stopped,
                         commands_applied=int(applied),
+                        takeoffs=md.takeoffs,
+                        landings=md.landings,
                     )
                 )
         targets = [
@@ -602,14 +629,14 @@ def add_bus_arguments(ap: argparse.ArgumentParser) -> None:
 def bus_config_from_args(args: argparse.Namespace, scenario: Scenario) -> bus.BusConfig:
     """The BusConfig the CLI asks for (ConfigError on a bad endpoint)."""
     mode = args.bus_mode or scenario.bus.mode
+    for endpoint in args.connect:
+        bus.validate_endpoint(endpoint, "--connect")
     connect = list(args.connect) or list(scenario.bus.connect)
     if mode == "client":
-        return bus.BusConfig.client(connect, prefix="--connect")
+        return bus.BusConfig.client(connect, prefix="bus")
     if not connect:
-        return bus.BusConfig.peer(scenario.bus.hub_port, prefix="--connect")
-    return bus.BusConfig(
-        mode="peer", connect=connect, listen=[bus.LOOPBACK_ANY_PORT], prefix="--connect"
-    )
+        return bus.BusConfig.peer(scenario.bus.hub_port, prefix="bus")
+    return bus.BusConfig(mode="peer", connect=connect, listen=[bus.LOOPBACK_ANY_PORT], prefix="bus")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -92,6 +92,8 @@ class TelloModel:
         self._a = np.zeros(3)  # last world acceleration, for ag*/pitch/roll
         self._yaw = 0.0
         self._phase = Phase.GROUNDED
+        self.takeoffs = 0  # climbs started (a repeated takeoff while up applies nothing)
+        self.landings = 0  # descents started, by command or by itself
         self._rc = (0, 0, 0, 0)
         self._battery = float(battery_pct)
         self._temp = self.params.temp_start_c
@@ -228,6 +230,7 @@ class TelloModel:
         if self.battery_reported_pct < self.params.min_takeoff_battery_pct:
             return "error Not enough battery"
         self._phase = Phase.TAKING_OFF
+        self.takeoffs += 1
         self._emergency = False
         self._takeoff_z0 = max(float(self._p[2]), 0.0)
         self._takeoff_elapsed = 0.0
@@ -239,6 +242,7 @@ class TelloModel:
         if self._phase is Phase.GROUNDED:
             return "error Not flying"
         self._phase = Phase.LANDING
+        self.landings += 1
         self._rc = (0, 0, 0, 0)
         return None
 
@@ -325,10 +329,12 @@ class TelloModel:
                 self._yaw = _wrap_deg(self._yaw + rate * dt)
             if self._since_cmd >= pr.auto_land_timeout_s:
                 self._phase = Phase.LANDING
+                self.landings += 1
                 self._rc = (0, 0, 0, 0)
                 events.append("auto_land")
             elif self.battery_reported_pct < pr.critical_battery_pct:
                 self._phase = Phase.LANDING
+                self.landings += 1
                 self._rc = (0, 0, 0, 0)
                 events.append("low_battery_land")
         elif self._phase is Phase.LANDING:

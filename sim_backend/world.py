@@ -60,22 +60,36 @@ class TargetField:
             self.state[:, 2:][out] = 0.0
 
     def _steering(self) -> np.ndarray:
-        """Accelerations (M, 2) away from walls and from other targets that are too close."""
+        """Accelerations (M, 2) of a driver who keeps clear of walls and of other targets.
+
+        Inside `wall_margin_m` of a wall and heading for it, brake just enough to stop at it
+        (a = v^2 / 2d, at most `max_brake`), plus a gentle push inwards; the same towards a
+        target closer than `min_spacing_m`. No instant stops: the estimator cannot know them.
+        """
+        max_brake = 1.0
         acc = np.zeros((self.state.shape[0], 2))
-        xy = self.state[:, :2]
+        xy, v = self.state[:, :2], self.state[:, 2:]
         if self.arena is not None:
             lo = np.array([self.arena[0], self.arena[2]])
             hi = np.array([self.arena[1], self.arena[3]])
-            near_lo = np.clip((lo + self.wall_margin_m - xy) / self.wall_margin_m, 0.0, 1.0)
-            near_hi = np.clip((xy - hi + self.wall_margin_m) / self.wall_margin_m, 0.0, 1.0)
-            acc += self.wall_accel_mps2 * (near_lo - near_hi)
+            for wall, sign in ((lo, -1.0), (hi, 1.0)):
+                dist = np.maximum(sign * (wall - xy), 1e-3)  # to this wall, per axis
+                inside = dist < self.wall_margin_m
+                towards = np.maximum(sign * v, 0.0)  # speed heading for the wall
+                brake = np.minimum(towards**2 / (2 * dist), max_brake)
+                push = self.wall_accel_mps2 * (1.0 - dist / self.wall_margin_m)
+                acc -= sign * np.where(inside, brake + push, 0.0)
         if self.min_spacing_m > 0 and len(xy) > 1:
             rel = xy[:, None, :] - xy[None, :, :]
             dist = np.linalg.norm(rel, axis=2)
             np.fill_diagonal(dist, np.inf)
-            close = np.clip((self.min_spacing_m - dist) / self.min_spacing_m, 0.0, 1.0)
             unit = rel / np.maximum(dist, 1e-9)[:, :, None]
-            acc += 2 * self.wall_accel_mps2 * np.einsum("ij,ijk->ik", close, unit)
+            closing = np.maximum(-np.einsum("ijk,ijk->ij", v[:, None, :] - v[None, :, :], unit), 0)
+            inside = dist < self.min_spacing_m
+            gap = np.maximum(dist - 0.5 * self.min_spacing_m, 1e-3)
+            brake = np.minimum(closing**2 / (2 * gap), max_brake)
+            push = self.wall_accel_mps2 * np.clip(1.0 - dist / self.min_spacing_m, 0.0, 1.0)
+            acc += np.einsum("ij,ijk->ik", np.where(inside, 0.5 * brake + push, 0.0), unit)
         return acc
 
 

@@ -73,6 +73,9 @@ class ObstacleInfo:
     radius: float = 0.0
 
 
+MAX_POSITION_M = 1e4  # beyond this a position is not data (m)
+
+
 @dataclass(frozen=True)
 class AdapterConfig:
     """What the adapter needs from a mission. Build with :meth:`from_scenario`."""
@@ -293,6 +296,9 @@ class RangeAdapter:
         pos = np.asarray(sample.position, dtype=float).reshape(3)
         if not np.all(np.isfinite(pos)):
             self._reject(body, "nonfinite", f"position {pos.tolist()}")
+            return None
+        if np.any(np.abs(pos) > MAX_POSITION_M):  # finite but no mocap volume is that large
+            self._reject(body, "range", f"position {pos.tolist()}")
             return None
         if track is not None:
             dt = stamp - track.stamp

@@ -245,6 +245,8 @@ class MotionCaptureSource(PoseSource):
         connect: replaces ``motioncapture.connect`` (tests); same signature.
         clock: wall clock for frame stamps.
         retry_s: first reconnect delay after a failure (doubles up to 5 s).
+        stop_timeout_s: how long :meth:`stop` waits for the reader thread (it may be blocked in
+            ``waitForNextFrame`` until the system's next frame).
     """
 
     def __init__(
@@ -256,6 +258,7 @@ class MotionCaptureSource(PoseSource):
         connect: Callable[[str, dict[str, str]], Any] | None = None,
         clock: Callable[[], float] = time.time,
         retry_s: float = 0.5,
+        stop_timeout_s: float = 2.0,
     ) -> None:
         super().__init__()
         if system not in MOTIONCAPTURE_SYSTEMS:
@@ -268,6 +271,7 @@ class MotionCaptureSource(PoseSource):
         self._connect = connect
         self._clock = clock
         self._retry_s = retry_s
+        self._stop_timeout_s = stop_timeout_s
         self._halt = threading.Event()
         self._thread: threading.Thread | None = None
         self.connected = threading.Event()
@@ -280,12 +284,19 @@ class MotionCaptureSource(PoseSource):
         self._thread = threading.Thread(target=self._run, name=f"mocap-{self.system}", daemon=True)
         self._thread.start()
 
-    def _stop(self, timeout_s: float = 2.0) -> None:
+    def _stop(self) -> None:
         self._halt.set()
         if self._thread is not None:
-            self._thread.join(timeout_s)
+            self._thread.join(self._stop_timeout_s)
             if self._thread.is_alive():
                 log.warning("%s reader still blocked in waitForNextFrame; leaving it", self.system)
+
+    def join(self, timeout_s: float | None = None) -> bool:
+        """Wait for the reader thread to end (after :meth:`stop`); True if it has."""
+        if self._thread is None:
+            return True
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
 
     def _run(self) -> None:
         delay = self._retry_s

@@ -3,7 +3,8 @@
 * Telemetry per drone at the state rate (10 Hz): state fields, link age and state, command
   round trip, setpoint age, rc rate, latency (mocap sample -> rc datagram leaving, from the
   setpoint's `source_stamp`), the active failsafe.
-* Setpoints per drone, sent as `rc` at a fixed rate by one loop. The setpoint watchdog judges
+* Setpoints per drone, sent as `rc` as soon as they arrive (lowest latency), and by a fixed-rate
+  loop for drones that got nothing fresh this period (hover, watchdog). The setpoint watchdog judges
   by data age: no fresh setpoint for 0.3 s -> hover (`rc 0 0 0 0`), 1.5 s -> land. A frozen
   executive is caught as surely as a dead one.
 * Commands (connect, takeoff, land, emergency, hover) as queries answered with an ack; several
@@ -84,6 +85,7 @@ class TelloDriverNode:
         self._servers = []
         self._subs = []
         self._process_token = None
+        self._fresh = threading.Event()  # a setpoint arrived: send it now
 
     # ---- bus wiring ----------------------------------------------------------------------
     def start(self) -> None:
@@ -130,6 +132,7 @@ class TelloDriverNode:
             rt.setpoint = sp
             rt.setpoint_at = time.monotonic()
             rt.fresh_stamp = sp.source_stamp
+        self._fresh.set()
 
     def _on_command(self, cmd: m.DroneCommand) -> m.CommandAck:
         if cmd.drone not in self.drones:
@@ -201,13 +204,21 @@ class TelloDriverNode:
         threading.Thread(target=work, name=f"land:{drone}", daemon=True).start()
 
     # ---- loops ---------------------------------------------------------------------------
-    def rc_tick(self, now: float) -> None:
-        """One rc period: follow, hover or land each flying drone (setpoint watchdog)."""
+    def rc_tick(self, now: float, fresh_only: bool = False) -> None:
+        """Follow, hover or land each flying drone (setpoint watchdog).
+
+        `fresh_only`: only drones whose newest setpoint has not been sent yet (on arrival);
+        otherwise every drone that got no rc in the last 0.6 period (the fixed-rate pass).
+        """
         for drone, rt in self.drones.items():
             if not self.link.is_flying(drone):
                 continue
             with self.lock:
                 if rt.landing:
+                    continue
+                if fresh_only and rt.fresh_stamp is None:
+                    continue
+                if not fresh_only and rt.rc_times and now - rt.rc_times[-1] < 0.6 * self.rc_period:
                     continue
                 sp, sp_at, stamp = rt.setpoint, rt.setpoint_at, rt.fresh_stamp
                 rt.fresh_stamp = None
@@ -234,7 +245,8 @@ class TelloDriverNode:
                     rt.rc_times.append(now)
             except LinkError as exc:
                 log.warning("%s: rc not sent: %s", drone, exc)
-        self.link.keepalive()
+        if not fresh_only:
+            self.link.keepalive()
 
     def publish_telemetry(self, now: float) -> None:
         for drone, rt in self.drones.items():
@@ -288,10 +300,17 @@ class TelloDriverNode:
             rt.token = None
 
     def run(self, stop: threading.Event) -> None:
-        """rc at its fixed rate and telemetry at its rate, paced on absolute deadlines."""
+        """Fresh setpoints at once; rc at its fixed rate and telemetry at its rate otherwise,
+        paced on absolute deadlines."""
         next_rc = next_tm = time.monotonic()
         while not stop.is_set():
             now = time.monotonic()
+            if self._fresh.is_set():
+                self._fresh.clear()
+                try:
+                    self.rc_tick(now, fresh_only=True)
+                except Exception:
+                    log.exception("rc on arrival failed")
             if now >= next_rc:
                 try:
                     self.rc_tick(now)
@@ -308,7 +327,7 @@ class TelloDriverNode:
                 next_tm += self.telemetry_period
                 if next_tm < now:
                     next_tm = now + self.telemetry_period
-            stop.wait(max(0.0, min(next_rc, next_tm) - time.monotonic()))
+            self._fresh.wait(max(0.0, min(next_rc, next_tm) - time.monotonic()))
 
 
 def drone_addresses(mission: Scenario, loopback_base: int | None) -> dict[str, str]:

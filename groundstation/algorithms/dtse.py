@@ -36,16 +36,20 @@ VarianceMode = Literal["averaged", "paper"]
 
 # Floor on the output-noise variance (m^4): keeps the gain finite for noise-free ranges (q = 0).
 UPSILON_FLOOR_M4 = 1e-6
+# Plausibility bounds of the inputs: a range or a position beyond these is not data.
+MAX_RANGE_M = 1e4
+MAX_POSITION_M = 1e5
 
 
 @dataclass(frozen=True)
 class DtseParams:
-    accel_variance: float  # Q_j = accel_variance * I (m^2/s^4), eq. 3
+    accel_variance: float  # Q_j = accel_variance * I (m^2/s^4), eq. 3, per sample of q_period_s
     mode: EstimatorMode = "dtse"
     variance: VarianceMode = "averaged"
     init_velocity_std_mps: float = 0.5  # prior on target speed at initialisation
     init_along_std_m: float = 0.3  # prior along the pair's baseline at initialisation
     lost_after_s: float = 3.0  # no measurement for this long: the track is lost
+    q_period_s: float | None = None  # period Q is defined at; None: every step's own dt
     reinit_std_m: float = 3.0  # position std beyond which a seen target is re-initialised
 
     def __post_init__(self) -> None:
@@ -184,9 +188,13 @@ class RangeFrame:
 
     @property
     def seen(self) -> np.ndarray:
-        """(N, M) drone i has a full, finite set of samples of target j."""
-        ok = np.all(np.isfinite(self.samples), axis=2)
-        return ok & np.all(np.isfinite(self.drone_xy), axis=1)[:, None]
+        """(N, M) drone i has a full set of plausible samples of target j (finite, 0..10 km)
+        and a plausible position of its own."""
+        with np.errstate(invalid="ignore"):
+            ok = np.all((self.samples >= 0) & (self.samples <= MAX_RANGE_M), axis=2)
+            pos_ok = np.all(np.abs(self.drone_xy) <= MAX_POSITION_M, axis=1)
+            q_ok = np.isfinite(self.q) & (self.q >= 0) & (self.q <= MAX_RANGE_M)
+        return ok & (pos_ok & q_ok)[:, None]
 
 
 class TargetEstimator:
@@ -210,6 +218,7 @@ class TargetEstimator:
         self.updated = np.zeros(n_targets, dtype=bool)  # got a measurement in the last step
         self.since_update_s = np.full(n_targets, np.inf)
         self.hold_xy = np.zeros((n_targets, 2))  # last measured position estimate (m)
+        self.resets = 0  # tracks dropped because they went non-finite
 
     @property
     def lost(self) -> np.ndarray:
@@ -230,13 +239,14 @@ class TargetEstimator:
         p = self.params
         if self.initialised.any():
             live = self.initialised
-            self.eta[live], self.zeta[live] = predict(
-                self.eta[live], self.zeta[live], dt, p.accel_variance
-            )
+            # Q is a per-sample variance (eq. 3); at another period keep the same velocity
+            # diffusion per second: Q dt_Q / dt (the loop rate can change, the model does not).
+            q = p.accel_variance if p.q_period_s is None else p.accel_variance * p.q_period_s / dt
+            self.eta[live], self.zeta[live] = predict(self.eta[live], self.zeta[live], dt, q)
         self.updated[:] = False
         seen = frame.seen
         f = frame.samples.shape[2]
-        ms = mean_square(np.where(np.isfinite(frame.samples), frame.samples, 0.0))  # (N, M)
+        ms = mean_square(np.where(seen[:, :, None], frame.samples, 0.0))  # (N, M)
         i, g = pairs[:, 0], pairs[:, 1]
         has_pair = (i >= 0) & (g >= 0)
         j_all = np.arange(self.n_targets)
@@ -268,6 +278,16 @@ class TargetEstimator:
                 self.updated[j] = True
         else:
             self._update_fused(seen, ms, frame, ii, pair_sees, fresh)
+        # A track that went non-finite (it cannot recover) is dropped and counted.
+        broken = ~(
+            np.all(np.isfinite(self.eta), axis=1) & np.all(np.isfinite(self.zeta), axis=(1, 2))
+        )
+        if broken.any():
+            self.resets += int(broken.sum())
+            self.eta[broken] = 0.0
+            self.zeta[broken] = np.eye(4)
+            self.initialised[broken] = False
+            self.updated[broken] = False
         self.since_update_s = np.where(self.updated, 0.0, self.since_update_s + dt)
         self.hold_xy[self.updated] = self.eta[self.updated, :2]
 

@@ -140,3 +140,32 @@ def separation_filter(
         if len(obstacle_xy) and len(ko):
             unresolved += int((obstacle_deficit() > 0).sum())
     return out, SafetyReport(adjusted, unresolved)
+
+
+def geofence_filter(
+    pos: np.ndarray,
+    v: np.ndarray,
+    horizon_s: float,
+    fence: tuple[float, float, float, float, float, float],
+    margin_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Clamp velocities (N, 3) so pos + horizon * v stays inside the fence minus the margin.
+
+    fence = (xmin, xmax, ymin, ymax, zmin, zmax), m. A drone outside the shrunk fence may only
+    move back in. Returns the clamped velocities and a (N,) mask of drones outside the fence
+    itself (a breach: the caller lands them). Rows with non-finite input are left as given.
+    """
+    lo = np.array([fence[0], fence[2], fence[4]]) + margin_m
+    hi = np.array([fence[1], fence[3], fence[5]]) - margin_m
+    lo[2] = fence[4]  # the floor needs no margin: landing goes there
+    out = v.copy()
+    ok = np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(v), axis=1)
+    p = np.where(ok[:, None], pos, 0.0)
+    vmax = (hi - p) / horizon_s  # the largest velocity that keeps the end point inside
+    vmin = (lo - p) / horizon_s
+    clamped = np.clip(out, np.minimum(vmin, 0.0), np.maximum(vmax, 0.0))
+    out = np.where(ok[:, None], clamped, out)
+    outer_lo = np.array([fence[0], fence[2], fence[4] - 0.5])
+    outer_hi = np.array([fence[1], fence[3], fence[5]])
+    breach = ok & np.any((p < outer_lo) | (p > outer_hi), axis=1)
+    return out, breach

@@ -44,10 +44,7 @@ from groundstation.scenario import Scenario, load_scenario
 log = logging.getLogger("groundstation.executive")
 
 PROCESS = "executive"
-SCAN_STALE_S = 0.1  # a drone's mocap/ranges older than this: it holds position
-SCAN_LAND_S = 2.0  # older than this: it lands
-TELEMETRY_STALE_S = 1.0
-MIN_TAKEOFF_BATTERY_PCT = 30
+RESEND_S = 1.0  # failsafe land / emergency re-sent this often until acknowledged
 
 
 @dataclass
@@ -102,6 +99,14 @@ class Executive:
         self.record = _Record()
         self.cbaa_rounds = 0
         self.pos = np.full((self.n, 3), np.nan)
+        self.safety = mission.safety
+        self.grounded: dict[str, str] = {}  # drone -> why the executive took it out
+        self.last_resend: dict[str, float] = {}
+        self.preflight_failures: list[str] = []
+        self.scan_times: dict[str, collections.deque] = {
+            d: collections.deque(maxlen=50) for d in self.drone_ids
+        }
+        self.new_data = threading.Event()  # a RangeScan arrived since the last tick
         self._requesters = {
             d: bus.Requester(
                 session,
@@ -146,6 +151,8 @@ class Executive:
             sc.vehicle_limits(),
             sensing_radius_m=sc.sensing.r2_m,
             path_model="velocity",
+            geofence=sc.geofence(),
+            fence_margin_m=sc.safety.fence_margin_m,
         )
 
     def close(self) -> None:
@@ -157,8 +164,21 @@ class Executive:
 
     # ---- inputs (Zenoh threads) ----------------------------------------------------------
     def _on_scan(self, scan: m.RangeScan) -> None:
+        """Newest scan per drone; wake the loop once a mocap frame's scans are all in."""
+        now = time.monotonic()
         with self.lock:
-            self.inputs.scans[scan.drone] = (time.monotonic(), scan)
+            self.inputs.scans[scan.drone] = (now, scan)
+            if scan.drone in self.scan_times:
+                self.scan_times[scan.drone].append(now)
+            stamp = scan.source_stamp
+            recent = sum(1 for got, _ in self.inputs.scans.values() if now - got < 0.5)
+            complete = all(
+                sc.source_stamp >= stamp
+                for got, sc in self.inputs.scans.values()
+                if now - got < 0.5
+            )
+        if complete and recent:
+            self.new_data.set()
 
     def _on_tm(self, tm: m.DroneTelemetry) -> None:
         with self.lock:
@@ -199,10 +219,9 @@ class Executive:
         if a == "land":
             if cmd.drone not in self.drone_ids:
                 return False, f"unknown drone {cmd.drone!r}"
-            self.pipeline.set_available(self.drone_ids.index(cmd.drone), False)
-            self._send(cmd.drone, "land", force=True)
+            self._take_out(time.monotonic(), cmd.drone, f"operator {cmd.operator} asked to land")
             self._reassign_needed = True
-            return True, f"landing {cmd.drone}"
+            return True, f"landing {cmd.drone}; its target is re-auctioned"
         order = {
             "connect": "idle",
             "preflight": "connect",
@@ -280,6 +299,16 @@ class Executive:
         ms = self.mission.mission
         setpoint = np.zeros((self.n, 3))
 
+        if self.emergency_latched:
+            for d in self.drone_ids:  # re-sent until every drone acknowledged it
+                if (
+                    d not in self.acked["emergency"]
+                    and now - self.last_resend.get(d, -1e9) > RESEND_S
+                ):
+                    self.last_resend[d] = now
+                    self._send(d, "emergency", force=True)
+        elif self.phase in ("takeoff", "assign", "encircle"):
+            self._failsafes(now, flying, fresh)
         if self.phase == "connect":
             for d in self.drone_ids:
                 if d not in self.acked["connect"]:
@@ -294,7 +323,7 @@ class Executive:
             if not failed and self.auto:
                 self._set_phase("takeoff")
             elif failed and in_phase > 1.0:
-                self._warn("preflight: " + "; ".join(failed))
+                self._warn("preflight no-go: " + "; ".join(failed)[:100])
         elif self.phase == "takeoff":
             for d in self.drone_ids:
                 if d not in self.acked["takeoff"]:
@@ -347,7 +376,7 @@ class Executive:
                 continue
             got, scan = item
             self.pos[i] = [scan.position.x, scan.position.y, scan.position.z]
-            if now - got > SCAN_STALE_S:
+            if now - got > self.safety.mocap_hold_s:
                 continue
             fresh[i] = True
             stamps.append(scan.source_stamp)
@@ -360,20 +389,85 @@ class Executive:
         return frame, fresh, (min(stamps) if stamps else time.time())
 
     def _preflight(self, now: float, fresh: np.ndarray) -> list[str]:
+        """Go/no-go: state age, battery, temperature, command round trip, mocap rate, fence."""
+        sf = self.safety
+        fence = self.mission.geofence()
         failed = []
         for i, d in enumerate(self.drone_ids):
             item = self.inputs.telemetry.get(d)
-            if item is None or now - item[0] > TELEMETRY_STALE_S:
-                failed.append(f"{d} no telemetry")
-            elif item[1].battery_pct < MIN_TAKEOFF_BATTERY_PCT:
-                failed.append(f"{d} battery {item[1].battery_pct}% < {MIN_TAKEOFF_BATTERY_PCT}%")
-            if not fresh[i]:
-                failed.append(f"{d} no mocap/ranges")
+            if item is None or now - item[0] > sf.link_lost_s:
+                failed.append(f"{d} no drone state")
+            else:
+                tm = item[1]
+                if tm.battery_pct < sf.min_takeoff_battery_pct:
+                    failed.append(
+                        f"{d} battery {tm.battery_pct}% < {sf.min_takeoff_battery_pct:g}%"
+                    )
+                if tm.temp_high_c > sf.max_takeoff_temp_c:
+                    failed.append(
+                        f"{d} temperature {tm.temp_high_c:g} C > {sf.max_takeoff_temp_c:g} C"
+                    )
+                if tm.rtt_ms is not None and tm.rtt_ms > sf.preflight_max_rtt_ms:
+                    failed.append(f"{d} command round trip {tm.rtt_ms:.0f} ms")
+            times = self.scan_times[d]
+            recent = [t for t in times if now - t <= 1.0]
+            if not fresh[i] or len(recent) < sf.preflight_min_mocap_hz:
+                failed.append(f"{d} mocap {len(recent)} Hz < {sf.preflight_min_mocap_hz:g} Hz")
+            elif fence is not None:
+                x, y, _ = self.pos[i]
+                if not (fence[0] <= x <= fence[1] and fence[2] <= y <= fence[3]):
+                    failed.append(f"{d} starts outside the geofence")
+        self.preflight_failures = failed
         return failed
+
+    def _take_out(self, now: float, drone: str, why: str, action: str = "land") -> None:
+        """Failsafe: stop using a drone (its target is re-auctioned) and land it, re-sending."""
+        if drone not in self.grounded:
+            self.grounded[drone] = why
+            self._warn(f"{drone}: {why}: {action}")
+            self.pipeline.set_available(self.drone_ids.index(drone), False)
+        if now - self.last_resend.get(drone, -1e9) > RESEND_S:
+            # Re-sent only once the previous request has ended (failed or timed out): a
+            # command the drone may still apply is never sent twice.
+            self.last_resend[drone] = now
+            self._send(drone, action, force=action == "emergency")
+
+    def _failsafes(self, now: float, flying: np.ndarray, fresh: np.ndarray) -> None:
+        sf = self.safety
+        for i, d in enumerate(self.drone_ids):
+            item = self.inputs.telemetry.get(d)
+            if d in self.grounded:
+                if item is not None and not item[1].flying and item[1].link_state != "lost":
+                    continue  # down and known to be down
+                if self.grounded[d] != "emergency":
+                    self._take_out(now, d, self.grounded[d])
+                continue
+            if item is None:
+                continue
+            age, tm = now - item[0], item[1]
+            if age > sf.link_lost_s or tm.link_state == "lost":
+                self._take_out(now, d, "link lost")
+            elif tm.flying and tm.battery_pct <= sf.land_battery_pct:
+                self._take_out(now, d, f"battery {tm.battery_pct}%")
+            elif tm.flying and tm.temp_high_c >= sf.land_temp_c:
+                self._take_out(now, d, f"temperature {tm.temp_high_c:g} C")
+            elif tm.flying and tm.battery_pct <= sf.warn_battery_pct:
+                self._warn(f"{d}: battery low ({tm.battery_pct}%)")
+            elif tm.flying and tm.temp_high_c >= sf.warn_temp_c:
+                self._warn(f"{d}: temperature high ({tm.temp_high_c:g} C)")
+            got = self.inputs.scans.get(d)
+            if (
+                flying[i]
+                and d not in self.grounded
+                and got is not None
+                and now - got[0] > sf.mocap_land_s
+            ):
+                self._take_out(now, d, f"no mocap for {sf.mocap_land_s:g} s")
 
     def _encircle(self, now, dt, frame, fresh, flying) -> np.ndarray:
         pipe = self.pipeline
-        available = flying & fresh
+        # A drone with stale mocap holds (zero setpoint) but keeps its target for a while.
+        available = flying & np.array([d not in self.grounded for d in self.drone_ids])
         if self._reassign_needed or not np.array_equal(available, pipe.available):
             for i in range(self.n):
                 pipe.set_available(i, bool(available[i]))
@@ -395,13 +489,10 @@ class Executive:
                 vel[i] = [v.x, v.y, v.z]
         pos = np.where(np.isfinite(self.pos), self.pos, 0.0)
         out = pipe.step(now - self.started_at, dt, pos, vel, frame, self.obs_xy, self.obs_r)
-        setpoint = np.where(available[:, None], out.velocity_setpoint, 0.0)
+        setpoint = np.where((available & fresh)[:, None], out.velocity_setpoint, 0.0)
         self._record(now)
-        for i, d in enumerate(self.drone_ids):
-            got = self.inputs.scans.get(d)
-            if flying[i] and got is not None and now - got[0] > SCAN_LAND_S:
-                self._warn(f"{d}: no mocap for {SCAN_LAND_S:.0f} s: landing")
-                self._send(d, "land")
+        for i in np.flatnonzero(out.fence_breach & flying):
+            self._take_out(now, self.drone_ids[i], "outside the geofence")
         return setpoint
 
     def _record(self, now: float) -> None:
@@ -575,6 +666,8 @@ class Executive:
                     "samples": int(lat.size),
                 },
                 "final_phase": self.phase,
+                "preflight_failures": list(self.preflight_failures),
+                "taken_out": dict(self.grounded),
                 "warnings": list(self.warnings),
             }
 
@@ -590,9 +683,23 @@ def _finite(x: float) -> float | None:
 
 
 def run(executive: Executive, stop: threading.Event, done: threading.Event | None = None) -> None:
+    """Tick at `rate_hz` on the newest data, as soon as fresh data arrive.
+
+    A tick is due one period after the previous one; it runs when the next complete mocap
+    frame's scans arrive after that (so setpoints leave right after a sample, computed on data
+    a few ms old, never a frame old), or half a period late without new data (so phases and
+    failsafes never stall). Due times advance by whole periods: the rate stays exact.
+    """
     period = 1.0 / executive.mission.mission.rate_hz
-    next_t = time.monotonic()
+    due = time.monotonic()
     while not stop.is_set():
+        now = time.monotonic()
+        if now < due:
+            stop.wait(due - now)
+            continue
+        executive.new_data.clear()  # a frame completed before `due` is already old
+        executive.new_data.wait(max(0.0, due + 0.5 * period - time.monotonic()))
+        executive.new_data.clear()
         now = time.monotonic()
         try:
             executive.tick(now)
@@ -600,10 +707,7 @@ def run(executive: Executive, stop: threading.Event, done: threading.Event | Non
             log.exception("executive tick failed")
         if done is not None and executive.phase == "done":
             done.set()
-        next_t += period
-        if next_t < time.monotonic():
-            next_t = time.monotonic() + period
-        stop.wait(max(0.0, next_t - time.monotonic()))
+        due = max(due + period, now + 0.5 * period)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -15,7 +15,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -351,21 +351,21 @@ def drone_health(snap: Snapshot, drone: str) -> DroneHealth:
 
 
 def cov_ellipse(
-    cov16: Iterable[float], sigmas: float = 2.0, floor_m: float = 1e-3
+    cov16: Sequence[float], sigmas: float = 2.0, floor_m: float = 1e-3
 ) -> tuple[float, float, float]:
     """Semi-axes (a ≥ b, m) and the angle of `a` (rad, CCW from +x) of the `sigmas` ellipse of the
-    xy block of a row-major 4x4 covariance over (x, y, vx, vy)."""
-    c = np.asarray(list(cov16), dtype=float)
-    if c.size != 16 or not np.all(np.isfinite(c)):
+    xy block of a row-major 4x4 covariance over (x, y, vx, vy). Closed form (2x2, symmetrised)."""
+    if len(cov16) != 16:
         return (floor_m, floor_m, 0.0)
-    p = c.reshape(4, 4)[:2, :2]
-    p = 0.5 * (p + p.T)
-    vals, vecs = np.linalg.eigh(p)  # ascending
-    vals = np.clip(vals, 0.0, None)
-    a = max(sigmas * math.sqrt(float(vals[1])), floor_m)
-    b = max(sigmas * math.sqrt(float(vals[0])), floor_m)
-    angle = math.atan2(float(vecs[1, 1]), float(vecs[0, 1]))
-    return (a, b, angle)
+    pxx, pxy, pyx, pyy = cov16[0], cov16[1], cov16[4], cov16[5]
+    if not all(math.isfinite(v) for v in (pxx, pxy, pyx, pyy)):
+        return (floor_m, floor_m, 0.0)
+    b_ = 0.5 * (pxy + pyx)
+    half_tr = 0.5 * (pxx + pyy)
+    disc = math.hypot(0.5 * (pxx - pyy), b_)
+    l1, l2 = max(half_tr + disc, 0.0), max(half_tr - disc, 0.0)
+    angle = 0.5 * math.atan2(2.0 * b_, pxx - pyy)
+    return (max(sigmas * math.sqrt(l1), floor_m), max(sigmas * math.sqrt(l2), floor_m), angle)
 
 
 def unit_circle_segments(n: int = 64) -> np.ndarray:

@@ -1,0 +1,261 @@
+"""The mocap range adapter process: ``python -m drivers.mocap --mission FILE_OR_NAME ...``.
+
+Reads poses from the mission's mocap source (``mocap.system == "sim"``: the sim backend's
+MocapFrames on the bus; otherwise a motioncapture system at ``mocap.hostname``; ``--source``
+overrides it, e.g. ``--source sim`` for the dry run of a hardware mission, ``--source mock`` for
+libmotioncapture's mock system holding the mission's start poses), runs them through
+:class:`~drivers.mocap.adapter.RangeAdapter` and publishes, per frame, a Pose per body on
+``keys.pose(fleet, body)`` and a RangeScan per drone on ``keys.range_scan(fleet, drone)``.
+
+Rate: ``--rate-hz`` (default ``mission.mocap_rate_hz``) caps the publish rate without adding
+delay: a frame is published as it arrives unless it comes within 0.9 period of the previous
+one. Holds the liveliness token ``keys.alive(fleet, "mocap")``, prints one
+ready line on stderr, exits 0 on SIGINT/SIGTERM after closing the source and the session.
+Exit status 2: bad mission or argument; 1: the bus could not be opened.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+
+import zenoh
+
+from drivers.mocap.adapter import AdapterConfig, RangeAdapter
+from drivers.mocap.sources import (
+    MOTIONCAPTURE_SYSTEMS,
+    BusPoseSource,
+    MotionCaptureSource,
+    PoseSource,
+    mock_rigid_bodies,
+)
+from groundstation import bus, keys
+from groundstation import messages as m
+from groundstation.errors import ConfigError, GroundStationError
+from groundstation.scenario import Scenario, load_scenario
+
+log = logging.getLogger("drivers.mocap")
+
+PROCESS_NAME = "mocap"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m drivers.mocap",
+        description="Mocap range adapter: poses in, per-drone range scans out (Zenoh).",
+    )
+    ap.add_argument("--mission", required=True, help="mission TOML file or scenario name")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override (repeatable)"
+    )
+    ap.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh hub (peer) or router (client) endpoint; repeatable (default: mission [bus])",
+    )
+    ap.add_argument("--bus-mode", choices=("peer", "client"), help="default: mission bus.mode")
+    ap.add_argument("--fleet", help="key prefix gs/<fleet>/ (default: mission.fleet)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the range noise")
+    ap.add_argument(
+        "--source",
+        choices=("mission", "sim", *MOTIONCAPTURE_SYSTEMS),
+        default="mission",
+        help="pose source: the mission's mocap.system (default), or force one; a dry run of a "
+        "hardware mission passes 'sim' (the sim backend's MocapFrames)",
+    )
+    ap.add_argument(
+        "--rate-hz", type=float, default=None, help="publish rate cap (default mocap_rate_hz)"
+    )
+    ap.add_argument("--max-speed", type=float, default=10.0, help="jump rejection speed limit, m/s")
+    ap.add_argument(
+        "--stale-after", type=float, default=0.1, help="poses older than this are not used, s"
+    )
+    ap.add_argument(
+        "--status-every",
+        type=float,
+        default=0.0,
+        help="log a counters line every this many seconds (0: only at exit)",
+    )
+    ap.add_argument("--log-level", default="WARNING", help="Python logging level")
+    return ap
+
+
+def _bus_config(args: argparse.Namespace, sc: Scenario) -> bus.BusConfig:
+    mode = args.bus_mode or sc.bus.mode
+    for endpoint in args.connect:
+        bus.validate_endpoint(endpoint, "--connect")
+    connect = list(args.connect) or list(sc.bus.connect)
+    if mode == "client":
+        return bus.BusConfig.client(connect, prefix="bus")
+    if not connect:
+        return bus.BusConfig.peer(sc.bus.hub_port, prefix="bus")
+    return bus.BusConfig(mode="peer", connect=connect, listen=[bus.LOOPBACK_ANY_PORT], prefix="bus")
+
+
+def make_source(
+    sc: Scenario, session: zenoh.Session, fleet: str, system: str | None = None
+) -> PoseSource:
+    """BusPoseSource for system ``sim``, else a MotionCaptureSource (default: mocap.system)."""
+    system = system or sc.mocap.system
+    if system == "sim":
+        return BusPoseSource(session, fleet)
+    options: dict[str, str] = {}
+    if system == "mock":  # a static room: every body at its mission start position
+        bodies = {d.body_name: tuple(float(v) for v in d.position) for d in sc.drones}
+        bodies.update(
+            {t.body_name: (float(t.position[0]), float(t.position[1]), 0.0) for t in sc.targets}
+        )
+        options = {
+            "rigid_bodies": mock_rigid_bodies(bodies),  # type: ignore[arg-type]
+            "frequency": str(max(1, round(sc.mission.mocap_rate_hz))),
+        }
+    return MotionCaptureSource(system, sc.mocap.hostname, options=options)
+
+
+class AdapterProcess:
+    """Source → adapter → publishers, on the calling thread."""
+
+    def __init__(
+        self,
+        sc: Scenario,
+        session: zenoh.Session,
+        source: PoseSource,
+        adapter: RangeAdapter,
+        *,
+        fleet: str,
+        rate_hz: float,
+    ) -> None:
+        self.source = source
+        self.adapter = adapter
+        self.period = 1.0 / rate_hz
+        self.published_frames = 0
+        self._pose_pubs = {
+            body: bus.Publisher(session, keys.pose(fleet, body), m.Pose, src=PROCESS_NAME)
+            for body in adapter.bodies()
+        }
+        self._scan_pubs = {
+            d.id: bus.Publisher(
+                session, keys.range_scan(fleet, d.id), m.RangeScan, src=PROCESS_NAME, express=True
+            )
+            for d in sc.drones
+        }
+
+    def run(self, stop: threading.Event, status_every_s: float = 0.0) -> None:
+        allowed_at: float | None = None  # earliest time of the next publication
+        next_status = time.monotonic() + status_every_s if status_every_s > 0 else math.inf
+        while not stop.is_set():
+            if allowed_at is not None:
+                wait = allowed_at - time.monotonic()
+                if wait > 0 and stop.wait(wait):
+                    break
+            frame = self.source.next_frame(timeout=0.1)
+            if time.monotonic() >= next_status:
+                next_status += status_every_s
+                self.log_status()
+            if frame is None:
+                continue
+            out = self.adapter.process(frame, time.time())
+            for scan in out.scans:  # ranges first: they are what the executive waits for
+                pub = self._scan_pubs.get(scan.drone)
+                if pub is not None:
+                    pub.put(scan)
+            for pose in out.poses:
+                pub = self._pose_pubs.get(pose.body)
+                if pub is not None:
+                    pub.put(pose)
+            self.published_frames += 1
+            # Rate cap without delay: a frame is published as soon as it arrives, unless it
+            # comes within 0.9 period of the previous publication (a faster source then gets
+            # every other frame, each still published on arrival).
+            allowed_at = time.monotonic() + 0.9 * self.period
+
+    def log_status(self) -> None:
+        s = self.source
+        log.warning(
+            "mocap adapter: source %s in=%d skipped=%d bad=%d published=%d adapter=%s%s",
+            s.name,
+            s.frames_in,
+            s.frames_skipped,
+            s.frames_bad,
+            self.published_frames,
+            self.adapter.snapshot(),
+            f" last_error={s.last_error!r}" if s.last_error else "",
+        )
+
+    def close(self) -> None:
+        for pub in (*self._pose_pubs.values(), *self._scan_pubs.values()):
+            pub.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
+        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
+        stream=sys.stderr,
+    )
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        sc = load_scenario(args.mission, args.set)
+        fleet = keys.check_id(args.fleet or sc.mission.fleet, "--fleet")
+        rate = args.rate_hz if args.rate_hz is not None else sc.mission.mocap_rate_hz
+        if not (math.isfinite(rate) and 0 < rate <= 1000):
+            raise ConfigError("--rate-hz", f"must be in (0, 1000] Hz, got {rate}")
+        try:
+            config = AdapterConfig.from_scenario(
+                sc, max_speed_mps=args.max_speed, stale_after_s=args.stale_after
+            )
+        except ValueError as exc:
+            raise ConfigError("--max-speed/--stale-after", str(exc)) from None
+        cfg = _bus_config(args, sc)
+    except ConfigError as exc:
+        print(f"mocap: error: {exc}", file=sys.stderr)
+        return 2
+    adapter = RangeAdapter(config, args.seed)
+    try:
+        with bus.open_session(cfg) as session:
+            token = bus.declare_alive(session, keys.alive(fleet, PROCESS_NAME))
+            system = sc.mocap.system if args.source == "mission" else args.source
+            source = make_source(sc, session, fleet, system)
+            proc = AdapterProcess(sc, session, source, adapter, fleet=fleet, rate_hz=rate)
+            try:
+                with source:
+                    print(
+                        f"mocap ready: source {system}, {len(sc.drones)} drones, "
+                        f"{len(sc.targets)} targets, fleet {fleet}, up to {rate:g} Hz",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    proc.run(stop, args.status_every)
+            finally:
+                proc.close()
+                if args.status_every > 0:
+                    proc.log_status()
+                with contextlib.suppress(Exception):
+                    token.undeclare()
+    except ConfigError as exc:
+        print(f"mocap: error: {exc}", file=sys.stderr)
+        return 2
+    except GroundStationError as exc:
+        print(f"mocap: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,419 @@
+"""The operator web UI: a viser server fed only by the Zenoh bus.
+
+Threads
+-------
+- Zenoh threads: the subscriptions store the newest message per key in :class:`LiveState`.
+- The render thread (``ui-render``): at ``rate_hz`` (20 Hz) it takes a snapshot and updates the
+  scene in place inside ``server.atomic()`` (one tick reaches the browser as one batch); it
+  samples the plots at ``sample_hz``, pushes plot data at ``plot_hz`` and rewrites the status
+  panels at ``panel_hz`` (only when their HTML changed).
+- viser's event loop and callback pool: GUI callbacks only open confirm modals and hand
+  commands to :class:`~groundstation.ui.controls.CommandDispatcher`, whose own worker threads do
+  the (blocking, time-limited) Zenoh queries.
+
+Security (DESIGN.md, "Web UI"): binds 127.0.0.1 unless told otherwise and says so loudly when
+it is not loopback; viser's share tunnel is disabled (:func:`disable_share_tunnel`); control
+actions exist only without ``--viewer-only``, per tab, behind operator mode and a confirm step.
+There is no authentication yet (issue 5).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ipaddress
+import logging
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import viser
+
+from groundstation import bus, keys
+from groundstation import messages as m
+from groundstation.errors import ConfigError, GroundStationError
+from groundstation.ui import panels
+from groundstation.ui.controls import ClientControls, CommandDispatcher
+from groundstation.ui.model import (
+    History,
+    LiveState,
+    MissionInfo,
+    WarningLog,
+    hex_color,
+    target_color,
+)
+from groundstation.ui.scene import SceneView
+
+log = logging.getLogger(__name__)
+
+PROCESS_NAME = "ui"
+
+
+@dataclass
+class UiConfig:
+    mission: MissionInfo
+    bus: bus.BusConfig
+    host: str = "127.0.0.1"
+    port: int = 8080
+    viewer_only: bool = False
+    operator: str = "operator"
+    rate_hz: float = 20.0
+    """Scene updates per second."""
+    sample_hz: float = 10.0
+    """Plot samples per second (one per executive state at most)."""
+    plot_hz: float = 2.0
+    """Plot data pushes per second."""
+    panel_hz: float = 4.0
+    """Status panel refreshes per second."""
+    command_timeout_s: float = 5.0
+    plot_window: int = 600
+    """Samples kept per plot series (60 s at 10 Hz)."""
+
+    @property
+    def fleet(self) -> str:
+        return self.mission.fleet
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def url_of(host: str, port: int) -> str:
+    shown = f"[{host}]" if ":" in host else host
+    return f"http://{shown}:{port}"
+
+
+def check_port_free(host: str, port: int) -> None:
+    """Raise ConfigError if (host, port) cannot be bound (viser would silently take the next)."""
+    if port == 0:
+        return
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise ConfigError("--port", f"cannot listen on {host}:{port}: {exc.strerror}") from None
+
+
+def disable_share_tunnel(server: viser.ViserServer) -> list[str]:
+    """Make viser's public share tunnel unreachable. Returns what was disabled.
+
+    viser 1.x lets *any connected browser* ask for a share URL (a ``ShareUrlRequest`` websocket
+    message makes the server open a tunnel to share.viser.studio). We unregister the handlers
+    for those messages, shadow ``request_share_url`` with a refusal, and hide the button.
+    """
+    done: list[str] = []
+    ws = getattr(server, "_websock_server", None)
+    msgs = getattr(viser, "_messages", None)
+    for name in ("ShareUrlRequest", "ShareUrlDisconnect"):
+        cls = getattr(msgs, name, None)
+        handlers = getattr(ws, "_incoming_handlers", None)
+        if cls is not None and ws is not None and handlers is not None and cls in handlers:
+            ws.unregister_handler(cls)
+            done.append(f"handler:{name}")
+
+    def refuse(*_args: Any, **_kwargs: Any) -> None:
+        log.warning("viser share tunnel requested and refused (disabled by the ground station)")
+        return None
+
+    server.request_share_url = refuse  # type: ignore[method-assign]
+    done.append("request_share_url")
+    return done
+
+
+class UiApp:
+    """Opens the bus and the viser server; :meth:`close` undoes both."""
+
+    def __init__(self, cfg: UiConfig) -> None:
+        self.cfg = cfg
+        self.mission = cfg.mission
+        self.state = LiveState()
+        self.history = History(self.mission.target_ids, maxlen=cfg.plot_window)
+        self.warnings = WarningLog()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._session: Any = None
+        self._subs: list[Any] = []
+        self._watch: bus.AliveWatch | None = None
+        self._token: Any = None
+        self.server: viser.ViserServer | None = None
+        self.scene: SceneView | None = None
+        self.dispatcher: CommandDispatcher | None = None
+        self._clients: dict[int, ClientControls] = {}
+        self._clients_lock = threading.Lock()
+        self._html: dict[str, viser.GuiHtmlHandle] = {}
+        self._html_cache: dict[str, str] = {}
+        self._plots: dict[str, viser.GuiUplotHandle] = {}
+        self._t0 = time.monotonic()
+        self.ticks = 0
+        self.render_hz: float | None = None
+        self.tick_ms_max = 0.0
+        self.url = ""
+
+    # -- start -------------------------------------------------------------------------------
+
+    def start(self) -> str:
+        """Open everything; returns the URL. Raises GroundStationError (bus, port)."""
+        cfg = self.cfg
+        check_port_free(cfg.host, cfg.port)
+        fleet = cfg.fleet
+        self._session = bus.open_session(cfg.bus)
+        st = self.state
+        sub = bus.subscribe
+        s = self._session
+        self._subs = [
+            sub(s, keys.exec_state(fleet), m.ExecutiveState, st.on_exec_state, st.stats),
+            sub(s, keys.all_telemetry(fleet), m.DroneTelemetry, st.on_telemetry, st.stats),
+            sub(s, keys.all_poses(fleet), m.Pose, st.on_pose, st.stats),
+            sub(s, keys.sim_truth(fleet), m.SimTruth, st.on_truth, st.stats),
+        ]
+        self._watch = bus.watch_alive(s, keys.alive(fleet, "executive"), st.on_alive)
+        self._token = bus.declare_alive(s, keys.alive(fleet, PROCESS_NAME))
+
+        server = viser.ViserServer(
+            host=cfg.host, port=cfg.port, label=f"Encirclement · {fleet}", verbose=False
+        )
+        self.server = server
+        disable_share_tunnel(server)
+        if cfg.port != 0 and server.get_port() != cfg.port:
+            raise ConfigError("--port", f"port {cfg.port} was taken while starting")
+        server.gui.configure_theme(control_width="large", show_share_button=False, show_logo=False)
+        # Shadows cost a lot in software-rendered browsers and add nothing to an overview.
+        server.scene.configure_default_lights(enabled=True, cast_shadow=False)
+        self._set_camera(server)
+        self.scene = SceneView(server.scene, self.mission)
+        self._build_gui(server)
+        if not cfg.viewer_only:
+            self.dispatcher = CommandDispatcher(
+                self._session,
+                fleet,
+                cfg.operator,
+                timeout_s=cfg.command_timeout_s,
+                on_log_change=self._refresh_command_log,
+            )
+            server.on_client_connect(self._on_connect)
+            server.on_client_disconnect(self._on_disconnect)
+        self._thread = threading.Thread(target=self._render_loop, name="ui-render", daemon=True)
+        self._thread.start()
+        self.url = url_of(cfg.host, server.get_port())
+        return self.url
+
+    def _set_camera(self, server: viser.ViserServer) -> None:
+        xmin, xmax, ymin, ymax = self.mission.bounds
+        cx, cy = (xmin + xmax) / 2.0, (ymin + ymax) / 2.0
+        span = max(xmax - xmin, ymax - ymin, 4.0)
+        server.initial_camera.look_at = (cx, cy + 0.05 * span, 0.3)
+        server.initial_camera.position = (cx, cy - 0.7 * span, 0.62 * span)
+        server.initial_camera.up = (0.0, 0.0, 1.0)
+
+    def _build_gui(self, server: viser.ViserServer) -> None:
+        gui = server.gui
+        gui.add_html(panels.STYLE, order=0)
+        with gui.add_folder("Mission", order=10):
+            self._html["mission"] = gui.add_html("…")
+            self._html["assignment"] = gui.add_html("…")
+        with gui.add_folder("Drones", order=20):
+            self._html["drones"] = gui.add_html("…")
+        # Plots get a panel of their own, docked left, so the status column stays short.
+        plots_panel = gui.add_panel()
+        with plots_panel.add_tab("Plots", viser.Icon.CHART_LINE):
+            targets = self.mission.target_ids
+            tseries = tuple(
+                {"label": t, "stroke": hex_color(target_color(i)), "width": 1.5}
+                for i, t in enumerate(targets)
+            )
+            self._plots["est"] = self._uplot(gui, "DTSE position error (m)", tseries)
+            self._plots["as"] = self._uplot(gui, "AS error (m)", tseries)
+            self._plots["rate"] = self._uplot(
+                gui, "Loop rate (Hz)", ({"label": "loop", "stroke": "#333", "width": 1.5},)
+            )
+            self._plots["latency"] = self._uplot(
+                gui,
+                "Latency (ms)",
+                (
+                    {"label": "mocap→rc p50", "stroke": "#1f77b4", "width": 1.5},
+                    {"label": "mocap→rc p99", "stroke": "#d62728", "width": 1.5},
+                    {"label": "loop p99", "stroke": "#7f7f7f", "width": 1.0},
+                ),
+            )
+        plots_panel.dock_left()
+        plots_panel.set_width(360)
+        gui.main_panel.dock_right()
+        gui.main_panel.set_width(480)
+        with gui.add_folder("Warnings", order=40):
+            self._html["warnings"] = gui.add_html(panels.warnings_html(self.warnings))
+        if not self.cfg.viewer_only:
+            with gui.add_folder("Commands", order=50):
+                self._html["commands"] = gui.add_html(panels.command_log_html([]))
+
+    @staticmethod
+    def _uplot(gui: viser.GuiApi, title: str, series: tuple[dict, ...]) -> viser.GuiUplotHandle:
+        empty = np.zeros(0, dtype=np.float64)
+        return gui.add_uplot(
+            data=(empty,) * (len(series) + 1),
+            series=({"label": "t (s)"}, *series),  # type: ignore[arg-type]
+            title=title,
+            scales={"x": {"time": False}, "y": {"auto": True}},
+            legend={"show": True},
+            height=170,
+        )
+
+    # -- clients -----------------------------------------------------------------------------
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        assert self.dispatcher is not None
+        controls = ClientControls(
+            client, self.dispatcher, self._drone_ids(), self._client_connected
+        )
+        with self._clients_lock:
+            self._clients[client.client_id] = controls
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        with self._clients_lock:
+            self._clients.pop(client.client_id, None)
+
+    def _client_connected(self, client_id: int) -> bool:
+        with self._clients_lock:
+            return client_id in self._clients
+
+    def _drone_ids(self) -> list[str]:
+        ids = list(self.mission.drone_ids)
+        if self.scene is not None:
+            ids += [d for d in self.scene.drones if d not in ids]
+        return ids
+
+    def _refresh_command_log(self) -> None:
+        if self.dispatcher is not None and "commands" in self._html:
+            self._set_html("commands", panels.command_log_html(self.dispatcher.log_entries()))
+
+    # -- render loop -------------------------------------------------------------------------
+
+    def _set_html(self, key: str, content: str) -> None:
+        if self._html_cache.get(key) != content:
+            self._html_cache[key] = content
+            self._html[key].content = content
+
+    def _render_loop(self) -> None:
+        try:
+            self._render_loop_inner()
+        except Exception:
+            log.exception("render loop died")
+
+    def _render_loop_inner(self) -> None:
+        cfg = self.cfg
+        assert self.server is not None and self.scene is not None
+        period = 1.0 / cfg.rate_hz
+        next_t = time.monotonic()
+        last_sample = last_plot = last_panel = -1e9
+        rate_t0, rate_n = time.monotonic(), 0
+        while not self._stop.is_set():
+            snap = self.state.snapshot()
+            t_start = time.perf_counter()
+            try:
+                with self.server.atomic():
+                    self.scene.update(snap)
+            except Exception:
+                log.exception("scene update failed")
+            now = snap.now
+            st = snap.exec_state
+            if st is not None and now - last_sample >= 1.0 / cfg.sample_hz:
+                last_sample = now
+                self.history.add(now - self._t0, st)
+                self.warnings.update(time.time(), st.warnings)
+            if now - last_plot >= 1.0 / cfg.plot_hz:
+                last_plot = now
+                self._update_plots()
+            if now - last_panel >= 1.0 / cfg.panel_hz:
+                last_panel = now
+                self._update_panels(snap)
+            self.ticks += 1
+            rate_n += 1
+            self.tick_ms_max = max(self.tick_ms_max, (time.perf_counter() - t_start) * 1e3)
+            if now - rate_t0 >= 2.0:
+                self.render_hz = rate_n / (now - rate_t0)
+                rate_t0, rate_n = now, 0
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:
+                next_t = time.monotonic()  # fell behind: do not try to catch up
+            elif delay > 0:
+                self._stop.wait(delay)
+
+    def _update_plots(self) -> None:
+        if self.history.samples == 0:
+            return
+        for key, handle in self._plots.items():
+            handle.data = self.history.arrays(key)
+
+    def _update_panels(self, snap: Any) -> None:
+        mission = self.mission
+        self._set_html(
+            "mission", panels.mission_html(snap, mission, self.render_hz, self.cfg.viewer_only)
+        )
+        self._set_html("assignment", panels.assignment_html(snap, mission))
+        assert self.scene is not None
+        self._set_html("drones", panels.drones_html(snap, mission, list(self.scene.drones)))
+        self._set_html("warnings", panels.warnings_html(self.warnings))
+
+    # -- stop --------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Stop rendering, then viser, then the bus (each step tolerates the previous failing)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        if self.dispatcher is not None:
+            with contextlib.suppress(Exception):
+                self.dispatcher.close()
+        if self.server is not None:
+            with contextlib.suppress(Exception):
+                self.server.stop()
+        for s in self._subs:
+            with contextlib.suppress(Exception):
+                s.close()
+        if self._watch is not None:
+            self._watch.close()
+        if self._token is not None:
+            with contextlib.suppress(Exception):
+                self._token.undeclare()
+        if self._session is not None:
+            with contextlib.suppress(Exception):
+                self._session.close()
+            self._session = None
+
+
+def serve_until(app: UiApp, stop: threading.Event, on_ready: Callable[[str], None]) -> None:
+    """Start `app`, report the URL, wait for `stop`, then close (also on errors)."""
+    try:
+        url = app.start()
+        on_ready(url)
+        while not stop.wait(0.5):
+            pass
+    finally:
+        app.close()
+
+
+def _ready(url: str) -> None:
+    print(f"ui ready: {url}", file=sys.stderr, flush=True)
+
+
+__all__ = [
+    "GroundStationError",
+    "UiApp",
+    "UiConfig",
+    "check_port_free",
+    "disable_share_tunnel",
+    "is_loopback",
+    "serve_until",
+    "url_of",
+]

@@ -1,0 +1,135 @@
+"""``python -m groundstation.ui``: the operator web UI as its own process.
+
+    python -m groundstation.ui --mission FILE_OR_NAME [--connect ENDPOINT ...]
+        [--bus-mode peer|client] [--fleet F] [--host 127.0.0.1] [--port 8080]
+        [--viewer-only] [--operator NAME]
+
+Without ``--connect`` the mission's ``[bus]`` section decides: a peer of the hub on
+``tcp/127.0.0.1:<bus.hub_port>``, or a client of ``bus.connect``. Prints
+``ui ready: http://HOST:PORT`` on stderr once serving; SIGINT/SIGTERM close the viser server and
+the Zenoh session and exit 0. Configuration errors exit 2 with one line naming the setting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+
+from groundstation import bus, keys
+from groundstation.errors import ConfigError, GroundStationError
+
+EXIT_USAGE = 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m groundstation.ui",
+        description="Operator web UI (viser): watches the mission on the Zenoh bus and sends "
+        "operator commands to the executive.",
+    )
+    p.add_argument("--mission", required=True, help="mission/scenario .toml or built-in name")
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh endpoint of the hub (peer) or router (client), e.g. tcp/127.0.0.1:7447; "
+        "repeatable (default: from the mission's [bus] section)",
+    )
+    p.add_argument("--bus-mode", choices=bus.MODES, help="peer (default) or client")
+    p.add_argument("--fleet", help="fleet name (default: the mission's mission.fleet)")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address the web server binds (default 127.0.0.1; anything else exposes the UI, "
+        "which has no authentication yet)",
+    )
+    p.add_argument("--port", type=int, default=8080, help="web server port (0: any free port)")
+    p.add_argument("--viewer-only", action="store_true", help="no control actions at all")
+    p.add_argument(
+        "--operator", default="operator", help="operator name sent with commands (an id)"
+    )
+    p.add_argument("--rate", type=float, default=20.0, help="scene updates per second")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    return p
+
+
+def config_from_args(args: argparse.Namespace):  # -> UiConfig
+    from groundstation.scenario import load_scenario
+    from groundstation.ui.app import UiConfig
+    from groundstation.ui.model import MissionInfo
+
+    sc = load_scenario(args.mission)
+    mission = MissionInfo.from_scenario(sc)
+    if args.fleet is not None:
+        keys.check_id(args.fleet, "--fleet")
+        mission = type(mission)(**{**mission.__dict__, "fleet": args.fleet})
+    mode = args.bus_mode or sc.bus.mode
+    connect = list(args.connect or [])
+    if not connect:
+        connect = list(sc.bus.connect) if mode == "client" else []
+        if mode == "peer" and not connect:
+            connect = [f"tcp/127.0.0.1:{sc.bus.hub_port}"]
+    for i, e in enumerate(connect):
+        bus.validate_endpoint(e, f"--connect[{i}]")
+    if mode == "client":
+        bus_cfg = bus.BusConfig.client(connect)
+    else:
+        bus_cfg = bus.BusConfig(mode="peer", connect=connect, listen=[bus.LOOPBACK_ANY_PORT])
+    if not 0 <= args.port <= 65535:
+        raise ConfigError("--port", f"{args.port} is not in 0-65535")
+    if not 0.5 <= args.rate <= 60:
+        raise ConfigError("--rate", "must be in [0.5, 60] Hz")
+    keys.check_id(args.operator, "--operator")
+    return UiConfig(
+        mission=mission,
+        bus=bus_cfg,
+        host=args.host,
+        port=args.port,
+        viewer_only=args.viewer_only,
+        operator=args.operator,
+        rate_hz=args.rate,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s ui %(levelname)s %(name)s: %(message)s",
+    )
+    from groundstation.ui.app import UiApp, _ready, is_loopback, serve_until
+
+    try:
+        cfg = config_from_args(args)
+    except GroundStationError as exc:
+        print(f"groundstation.ui: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if not is_loopback(cfg.host):
+        print(
+            f"groundstation.ui: WARNING: serving on {cfg.host}, not loopback: anyone who can "
+            "reach this address can watch"
+            + ("" if cfg.viewer_only else " and, in operator mode, command the drones")
+            + " (no authentication yet)",
+            file=sys.stderr,
+        )
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    app = UiApp(cfg)
+    try:
+        serve_until(app, stop, _ready)
+    except ConfigError as exc:
+        print(f"groundstation.ui: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except GroundStationError as exc:
+        print(f"groundstation.ui: error: {exc}", file=sys.stderr)
+        return 1
+    return 0

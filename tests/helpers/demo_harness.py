@@ -1,0 +1,170 @@
+"""Run `groundstation demo --headless` in a subprocess and watch its bus, for end-to-end tests.
+
+The harness joins the demo's Zenoh hub as one more peer, keeps the newest SimTruth, executive
+state and telemetry, injects faults through the sim backend's queryable and can stop or continue
+a named child process. Waits are condition polls with deadlines on the shared clock.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from groundstation import bus, keys
+from groundstation import messages as m
+from groundstation.launcher import free_port
+from sim_backend.backend import request_fault, wait_for_fault_server
+
+
+class DemoRun:
+    def __init__(
+        self,
+        tmp: Path,
+        *,
+        scenario: str = "paper-experiment",
+        duration_s: float = 40.0,
+        base_octet: int = 61,
+        overrides: tuple[str, ...] = (),
+        fleet: str = "gs",
+    ) -> None:
+        self.tmp = tmp
+        self.hub = free_port()
+        self.report_path = tmp / "report.json"
+        self.log_dir = tmp / "logs"
+        self.fleet = fleet
+        self.duration_s = duration_s
+        self.argv = [
+            sys.executable, "-m", "groundstation.cli", "demo", "--headless",
+            "--scenario", scenario, "--duration", str(duration_s),
+            "--report", str(self.report_path), "--hub-port", str(self.hub),
+            "--base-octet", str(base_octet), "--log-dir", str(self.log_dir),
+        ]  # fmt: skip
+        for item in overrides:
+            self.argv += ["--set", item]
+        self.lock = threading.Lock()
+        self.truth: m.SimTruth | None = None
+        self.state: m.ExecutiveState | None = None
+        self.telemetry: dict[str, m.DroneTelemetry] = {}
+        self.truth_log: list[tuple[float, m.SimTruth]] = []
+        self.proc: subprocess.Popen | None = None
+        self._session = None
+        self._subs: list = []
+        self.output = ""
+
+    # ---- lifecycle -------------------------------------------------------------------------
+    def __enter__(self) -> DemoRun:
+        self.proc = subprocess.Popen(
+            self.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        self._session = bus.open_session(bus.BusConfig.peer(hub_port=self.hub))
+        s = self._session
+        self._subs = [
+            bus.subscribe(s, keys.sim_truth(self.fleet), m.SimTruth, self._on_truth),
+            bus.subscribe(s, keys.exec_state(self.fleet), m.ExecutiveState, self._on_state),
+            bus.subscribe(s, keys.all_telemetry(self.fleet), m.DroneTelemetry, self._on_tm),
+        ]
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)  # the launcher lands first, then stops all
+            try:
+                self.output, _ = self.proc.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.output, _ = self.proc.communicate()
+        for sub in self._subs:
+            sub.close()
+        if self._session is not None:
+            self._session.close()
+
+    def finish(self, timeout_s: float | None = None) -> dict | None:
+        """Wait for the headless run to end by itself; return its report."""
+        assert self.proc is not None
+        self.output, _ = self.proc.communicate(timeout=timeout_s or self.duration_s + 150)
+        return self.report()
+
+    def report(self) -> dict | None:
+        if self.report_path.exists():
+            return json.loads(self.report_path.read_text())
+        return None
+
+    @property
+    def session(self):
+        return self._session
+
+    # ---- observation -------------------------------------------------------------------------
+    def _on_truth(self, t: m.SimTruth) -> None:
+        with self.lock:
+            self.truth = t
+            self.truth_log.append((time.monotonic(), t))
+
+    def _on_state(self, st: m.ExecutiveState) -> None:
+        with self.lock:
+            self.state = st
+
+    def _on_tm(self, tm: m.DroneTelemetry) -> None:
+        with self.lock:
+            self.telemetry[tm.drone] = tm
+
+    def wait_for(self, pred: Callable[[DemoRun], bool], timeout_s: float) -> float | None:
+        """Seconds until pred(self) held, or None on timeout."""
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout_s:
+            with self.lock:
+                ok = pred(self)
+            if ok:
+                return time.monotonic() - t0
+            if self.proc is not None and self.proc.poll() is not None:
+                return None
+            time.sleep(0.02)
+        return None
+
+    def phase(self) -> str | None:
+        return None if self.state is None else self.state.phase
+
+    def sim_drone(self, drone: str) -> m.SimDrone | None:
+        if self.truth is None:
+            return None
+        return next((d for d in self.truth.drones if d.drone == drone), None)
+
+    # ---- faults ------------------------------------------------------------------------------
+    def fault(self, action: str, drone: str | None = None, value: float | None = None):
+        assert wait_for_fault_server(self._session, self.fleet, 5.0)
+        reply = request_fault(self._session, self.fleet, action, drone=drone, value=value)
+        assert reply is not None and reply.ok, reply
+        return reply
+
+    def child_pid(self, module: str) -> int:
+        """PID of the demo's child running `python -m module` on this run's hub."""
+        needle = f"-m {module} "
+        for pid in os.listdir("/proc"):
+            if not pid.isdigit():
+                continue
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if needle in cmd and f"127.0.0.1:{self.hub}" in cmd:
+                return int(pid)
+        raise LookupError(module)
+
+    def children_alive(self) -> list[int]:
+        out = []
+        for pid in os.listdir("/proc"):
+            if not pid.isdigit():
+                continue
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if f"tcp/127.0.0.1:{self.hub}" in cmd and "groundstation.cli" not in cmd:
+                out.append(int(pid))
+        return out

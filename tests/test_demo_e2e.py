@@ -1,0 +1,107 @@
+"""End to end: `groundstation demo --headless` on paper-experiment, every process real.
+
+Four fake Tellos over UDP (driven by the real djitellopy-based driver), two moving UGVs, the
+range adapter and the executive on a loopback Zenoh bus. Checked in the sim backend's own truth
+(every drone flew and landed) and in the report (pairs, AS error, loop rate, latency).
+"""
+
+import json
+import subprocess
+import sys
+import threading
+
+import pytest
+
+from groundstation import bus, keys
+from groundstation import messages as m
+from groundstation.launcher import free_port
+
+DURATION_S = 40
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("demo")
+    hub = free_port()
+    report = tmp / "report.json"
+    phases: dict[str, set[str]] = {}
+    lock = threading.Lock()
+
+    def on_truth(t: m.SimTruth) -> None:
+        with lock:
+            for d in t.drones:
+                phases.setdefault(d.drone, set()).add(d.phase)
+
+    argv = [
+        sys.executable, "-m", "groundstation.cli", "demo", "--headless",
+        "--scenario", "paper-experiment", "--duration", str(DURATION_S), "--report", str(report),
+        "--hub-port", str(hub), "--base-octet", "31", "--log-dir", str(tmp / "logs"),
+    ]  # fmt: skip
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # Join the demo's bus as one more peer, to watch the simulated world itself.
+    with bus.open_session(bus.BusConfig.peer(hub_port=hub)) as session:
+        sub = bus.subscribe(session, keys.sim_truth("gs"), m.SimTruth, on_truth)
+        try:
+            out, _ = proc.communicate(timeout=DURATION_S + 150)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            sub.close()
+    with lock:
+        seen = {d: set(p) for d, p in phases.items()}
+    return (
+        proc.returncode,
+        out,
+        json.loads(report.read_text()) if report.exists() else None,
+        seen,
+        tmp,
+    )
+
+
+def test_demo_exits_cleanly_with_a_report(demo_run):
+    code, out, report, _, _tmp = demo_run
+    assert code == 0, out[-3000:]
+    assert report is not None, out[-3000:]
+    assert report["final_phase"] == "done"
+
+
+def test_every_drone_took_off_and_landed_in_the_sim(demo_run):
+    _, out, _, seen, _ = demo_run
+    assert set(seen) == {"tello1", "tello2", "tello3", "tello4"}, out[-2000:]
+    for drone, phases in seen.items():
+        assert {"taking_off", "flying", "landing", "grounded"} <= phases, (drone, phases)
+
+
+def test_cbaa_pairs_two_drones_per_ugv(demo_run):
+    _, _, report, _, _ = demo_run
+    pairs = report["assignment"]
+    assert set(pairs) == {"ugv1", "ugv2"}
+    drones = [d for pair in pairs.values() for d in pair]
+    assert sorted(drones) == ["tello1", "tello2", "tello3", "tello4"]
+
+
+def test_steady_state_as_error_and_loop_figures(demo_run):
+    _, _, report, _, _ = demo_run
+    assert report["as_error_m"]["p95"] < 0.5  # the paper's experimental figure
+    assert report["collisions"] == 0
+    assert report["loop_rate_hz"] > 18  # configured 20 Hz
+    assert report["latency_ms"]["samples"] > 100
+    assert report["latency_ms"]["p99"] < 50
+
+
+def test_ctrl_c_lands_every_drone_then_stops_every_process(tmp_path):
+    from helpers.demo_harness import DemoRun
+
+    with DemoRun(tmp_path, duration_s=120, base_octet=121) as run:
+        assert run.wait_for(lambda r: r.phase() == "encircle", 40.0) is not None, run.output
+        assert run.wait_for(lambda r: all(d.phase == "flying" for d in r.truth.drones), 10)
+        children = run.children_alive()
+        assert len(children) >= 4  # sim backend, driver, adapter, executive
+        run.proc.send_signal(__import__("signal").SIGINT)
+        landed = run.wait_for(
+            lambda r: all(d.phase == "grounded" and d.landings >= 1 for d in r.truth.drones), 30
+        )
+        assert landed is not None, "not every drone landed after Ctrl-C"
+        run.proc.wait(30)
+        assert run.proc.returncode == 130
+        assert run.children_alive() == []  # no orphans
