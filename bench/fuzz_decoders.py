@@ -44,12 +44,14 @@ def main() -> int:
     warnings.simplefilter("error", RuntimeWarning)
     rng = np.random.default_rng(args.seed)
     mocap, pipe = fuzz.MocapFuzzer(), fuzz.PipelineFuzzer()
-    ok = all([
-        run("tello state packets", fuzz.tello_packet, fuzz.check_tello_packet, args.cases, rng),
-        run("mission files", fuzz.mission_text, fuzz.check_mission_text, args.cases, rng),
-        run("mocap frames", mocap.frame, mocap.check, args.cases, rng),
-        run("pipeline inputs (no NaN out)", pipe.case, pipe.check, args.cases, rng),
-    ])  # fmt: skip
+    ok = all(
+        [
+            run("tello state packets", fuzz.tello_packet, fuzz.check_tello_packet, args.cases, rng),
+            run("mission files", fuzz.mission_text, fuzz.check_mission_text, args.cases, rng),
+            run("mocap frames", mocap.frame, mocap.check, args.cases, rng),
+            run("pipeline inputs (no NaN out)", pipe.case, pipe.check, args.cases, rng),
+        ]
+    )
     return 0 if ok else 1
 
 

@@ -109,9 +109,25 @@ def run_demo(n: int, duration: float, octet: int) -> dict:
         path = Path(tmp) / f"bench-{n}.toml"
         path.write_text(mission_text(n))
         report = Path(tmp) / "report.json"
-        cmd = [sys.executable, "-m", "groundstation.cli", "demo", "--headless", "--scenario",
-               str(path), "--duration", str(duration), "--report", str(report), "--hub-port", "0",
-               "--base-octet", str(octet), "--log-dir", str(Path(tmp) / "logs")]  # fmt: skip
+        cmd = [
+            sys.executable,
+            "-m",
+            "groundstation.cli",
+            "demo",
+            "--headless",
+            "--scenario",
+            str(path),
+            "--duration",
+            str(duration),
+            "--report",
+            str(report),
+            "--hub-port",
+            "0",
+            "--base-octet",
+            str(octet),
+            "--log-dir",
+            str(Path(tmp) / "logs"),
+        ]
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=duration + 180)
         if not report.exists():
             raise RuntimeError(f"demo with {n} drones failed:\n{out.stdout[-2000:]}")
@@ -126,13 +142,17 @@ def main() -> None:
     print(describe())
     p50, p99 = zenoh_floor()
     print(f"Zenoh floor (one way, loopback peers): p50 {p50:.3f} ms, p99 {p99:.3f} ms")
-    print(f"{'drones':>7} {'loop Hz':>8} {'period p99 ms':>14} {'latency p50 ms':>15} "
-          f"{'latency p99 ms':>15} {'samples':>8}")  # fmt: skip
+    print(
+        f"{'drones':>7} {'loop Hz':>8} {'period p99 ms':>14} {'latency p50 ms':>15} "
+        f"{'latency p99 ms':>15} {'samples':>8}"
+    )
     for n in (int(s) for s in args.sizes.split(",")):
         r = run_demo(n, args.duration, octet=60)
         lat = r["latency_ms"]
-        print(f"{n:>7} {r['loop_rate_hz']:>8.2f} {r['loop_period_p99_ms'] or 0:>14.1f} "
-              f"{lat['p50'] or 0:>15.2f} {lat['p99'] or 0:>15.2f} {lat['samples']:>8}")  # fmt: skip
+        print(
+            f"{n:>7} {r['loop_rate_hz']:>8.2f} {r['loop_period_p99_ms'] or 0:>14.1f} "
+            f"{lat['p50'] or 0:>15.2f} {lat['p99'] or 0:>15.2f} {lat['samples']:>8}"
+        )
 
 
 if __name__ == "__main__":

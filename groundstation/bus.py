@@ -48,6 +48,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import os
 import queue
 import re
 import threading
@@ -321,6 +322,38 @@ if callable(_register_pre_join):
     _register_pre_join(_close_leftover_sessions)
 else:  # pragma: no cover
     atexit.register(_close_leftover_sessions)
+
+
+ENV_USER: Final = "GS_BUS_USER"
+ENV_PASSWORD: Final = "GS_BUS_PASSWORD"
+
+
+def process_config(
+    mode: str | None,
+    connect: Iterable[str],
+    *,
+    default_mode: str = "peer",
+    default_connect: Iterable[str] = (),
+    hub_port: int = DEFAULT_HUB_PORT,
+) -> BusConfig:
+    """The BusConfig of one ground-station process from its CLI flags and its mission.
+
+    Peer (default): connect to the hub on 127.0.0.1:`hub_port` (or the given endpoints).
+    Client: connect only to the given router(s). Credentials for a router with usrpwd come from
+    the environment (``GS_BUS_USER``, ``GS_BUS_PASSWORD``), never from the command line, where
+    any local user could read them.
+    """
+    mode = mode or default_mode
+    endpoints = list(connect) or list(default_connect)
+    for i, endpoint in enumerate(endpoints):
+        validate_endpoint(endpoint, f"--connect[{i}]")
+    user = os.environ.get(ENV_USER) or None
+    password = os.environ.get(ENV_PASSWORD) or None
+    if mode == "client":
+        return BusConfig.client(endpoints, user=user, password=password)
+    if not endpoints:
+        endpoints = [f"tcp/127.0.0.1:{hub_port}"]
+    return BusConfig(mode="peer", connect=endpoints, listen=[LOOPBACK_ANY_PORT])
 
 
 def open_session(cfg: BusConfig | None = None) -> zenoh.Session:

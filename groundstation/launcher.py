@@ -26,7 +26,7 @@ from pathlib import Path
 from groundstation import bus, keys
 from groundstation import messages as m
 from groundstation.errors import ConfigError
-from groundstation.scenario import Scenario, load_scenario
+from groundstation.scenario import Scenario, line_of, load_scenario
 
 READY_TIMEOUT_S = 45.0
 LAND_TIMEOUT_S = 20.0
@@ -331,9 +331,12 @@ def _options(
     if not dry_run:
         if mission.mocap.system == "sim":
             raise ConfigError("mocap.system", "a real flight needs a motion-capture system")
+        text = Path(mission_arg).read_text() if Path(mission_arg).is_file() else ""
         for i, d in enumerate(mission.drones):
             if not d.address:
-                raise ConfigError(f"drones[{i}].address", f"drone {d.id} has no address")
+                line = line_of(text, f"drones[{i}]") if text else None
+                where = f" (line {line})" if line else ""
+                raise ConfigError(f"drones[{i}].address", f"drone {d.id} has no address{where}")
     opts = LiveOptions(
         mission_arg=mission_arg,
         overrides=overrides,

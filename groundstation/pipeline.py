@@ -93,6 +93,65 @@ class EncirclementPipeline:
         self._set_roles(drone_pos, frame)
         return result
 
+    def reassign(
+        self, drone_pos: np.ndarray, frame: RangeFrame, rng: np.random.Generator
+    ) -> CbaaResult:
+        """Re-auction only what broke: pairs whose two drones are still available keep them (and
+        their roles); CBAA runs over the free available drones (spares, partners of a lost
+        drone) and the targets left without a full pair. The others keep encircling."""
+        avail = self.available
+        intact = [
+            j for j, (i, g) in enumerate(self.pairs) if i >= 0 and g >= 0 and avail[i] and avail[g]
+        ]
+        busy = np.zeros(self.n_drones, dtype=bool)
+        for j in intact:
+            busy[self.pairs[j]] = True
+        free = np.flatnonzero(avail & ~busy)
+        open_targets = np.array([j for j in range(self.n_targets) if j not in intact], dtype=int)
+        seen = frame.seen
+        mean_range = np.full(seen.shape, np.nan)
+        mean_range[seen] = frame.samples[seen].mean(axis=1)
+        sub = cbaa_two_per_target(
+            drone_pos[free], mean_range[np.ix_(free, open_targets)], self.cbaa_params, rng
+        )
+        old_roles, old_target = self.role.copy(), self.target_of.copy()
+        target_of = np.full(self.n_drones, NO_TARGET, dtype=int)
+        for j in intact:
+            target_of[self.pairs[j]] = j
+        for k, t in enumerate(sub.drone_target):
+            if t != NO_TARGET:
+                target_of[free[k]] = open_targets[t]
+        self.target_of = target_of
+        self.pairs = np.full((self.n_targets, 2), NO_TARGET, dtype=int)
+        for j in range(self.n_targets):
+            holders = np.flatnonzero(target_of == j)[:2]
+            self.pairs[j, : len(holders)] = holders
+        self._set_roles(drone_pos, frame)
+        for j in intact:  # intact pairs keep their sides of the orbit
+            self.role[self.pairs[j]] = old_roles[self.pairs[j]]
+        for j in open_targets:  # a drone staying on its target keeps its side; the newcomer
+            i, g = self.pairs[j]  # takes the opposite one
+            if i < 0 or g < 0:
+                continue
+            stay = [d for d in (i, g) if old_target[d] == j and old_roles[d] != 0]
+            if len(stay) == 1:
+                other = g if stay[0] == i else i
+                self.role[stay[0]] = old_roles[stay[0]]
+                self.role[other] = -old_roles[stay[0]]
+        uncovered = [j for j in range(self.n_targets) if (self.pairs[j] < 0).any()]
+        spares = [i for i in range(self.n_drones) if avail[i] and target_of[i] == NO_TARGET]
+        result = CbaaResult(
+            drone_target=target_of,
+            rounds=sub.rounds,
+            messages=sub.messages,
+            converged=sub.converged,
+            uncovered=uncovered,
+            spares=spares,
+            views=sub.views,
+        )
+        self.last_assignment = result
+        return result
+
     def _set_roles(self, drone_pos: np.ndarray, frame: RangeFrame) -> None:
         """Drone i of each pair goes to s + P, drone g to s - P (Assumption 5, AS manner).
 

@@ -628,15 +628,13 @@ def add_bus_arguments(ap: argparse.ArgumentParser) -> None:
 
 def bus_config_from_args(args: argparse.Namespace, scenario: Scenario) -> bus.BusConfig:
     """The BusConfig the CLI asks for (ConfigError on a bad endpoint)."""
-    mode = args.bus_mode or scenario.bus.mode
-    for endpoint in args.connect:
-        bus.validate_endpoint(endpoint, "--connect")
-    connect = list(args.connect) or list(scenario.bus.connect)
-    if mode == "client":
-        return bus.BusConfig.client(connect, prefix="bus")
-    if not connect:
-        return bus.BusConfig.peer(scenario.bus.hub_port, prefix="bus")
-    return bus.BusConfig(mode="peer", connect=connect, listen=[bus.LOOPBACK_ANY_PORT], prefix="bus")
+    return bus.process_config(
+        args.bus_mode,
+        args.connect,
+        default_mode=scenario.bus.mode,
+        default_connect=scenario.bus.connect,
+        hub_port=scenario.bus.hub_port,
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -29,9 +29,28 @@ import numpy as np
 
 G = 9.80665
 STATE_KEYS: tuple[str, ...] = (
-    "mid", "x", "y", "z", "mpry", "pitch", "roll", "yaw", "vgx", "vgy", "vgz",
-    "templ", "temph", "tof", "h", "bat", "baro", "time", "agx", "agy", "agz",
-)  # fmt: skip
+    "mid",
+    "x",
+    "y",
+    "z",
+    "mpry",
+    "pitch",
+    "roll",
+    "yaw",
+    "vgx",
+    "vgy",
+    "vgz",
+    "templ",
+    "temph",
+    "tof",
+    "h",
+    "bat",
+    "baro",
+    "time",
+    "agx",
+    "agy",
+    "agz",
+)
 
 
 class Phase(enum.Enum):

@@ -77,3 +77,20 @@ def test_bad_input_is_one_line_and_exit_2(args, needle):
     lines = [line for line in out.stderr.splitlines() if "error" in line]
     assert len(lines) == 1 and needle in lines[0]
     assert "Traceback" not in out.stderr
+
+
+def test_real_run_refuses_a_mission_that_cannot_fly(tmp_path: Path):
+    text = (
+        Path(__file__).resolve().parents[1] / "missions" / "paper-experiment-vicon.toml"
+    ).read_text()
+    no_address = tmp_path / "m.toml"
+    no_address.write_text(text.replace(', address = "192.168.50.13"', ""))
+    out = run("run", str(no_address))
+    assert out.returncode == 2
+    assert "drones[2].address" in out.stderr and "tello3" in out.stderr and "line 14" in out.stderr
+    out = run("run", "paper-experiment")  # a sim scenario: no motion capture to fly with
+    assert out.returncode == 2 and "mocap.system" in out.stderr
+    bad_key = tmp_path / "k.toml"
+    bad_key.write_text(text.replace("rate_hz = 20.0", "rate_hertz = 20.0"))
+    out = run("dryrun", str(bad_key))
+    assert out.returncode == 2 and "mission.rate_hertz" in out.stderr and "line" in out.stderr

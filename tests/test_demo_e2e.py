@@ -33,10 +33,24 @@ def demo_run(tmp_path_factory):
                 phases.setdefault(d.drone, set()).add(d.phase)
 
     argv = [
-        sys.executable, "-m", "groundstation.cli", "demo", "--headless",
-        "--scenario", "paper-experiment", "--duration", str(DURATION_S), "--report", str(report),
-        "--hub-port", str(hub), "--base-octet", "31", "--log-dir", str(tmp / "logs"),
-    ]  # fmt: skip
+        sys.executable,
+        "-m",
+        "groundstation.cli",
+        "demo",
+        "--headless",
+        "--scenario",
+        "paper-experiment",
+        "--duration",
+        str(DURATION_S),
+        "--report",
+        str(report),
+        "--hub-port",
+        str(hub),
+        "--base-octet",
+        "31",
+        "--log-dir",
+        str(tmp / "logs"),
+    ]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     # Join the demo's bus as one more peer, to watch the simulated world itself.
     with bus.open_session(bus.BusConfig.peer(hub_port=hub)) as session:

@@ -36,6 +36,12 @@ def paired_drone(run: DemoRun) -> tuple[str, str]:
     return target, pair[0]
 
 
+def spare_drone(run: DemoRun) -> str:
+    with run.lock:
+        busy = {d for pair in run.state.assignment.values() for d in pair}
+        return next(d.drone for d in run.state.drones if d.drone not in busy)
+
+
 def as_error(run: DemoRun, target: str) -> float | None:
     est = next((e for e in run.state.estimates if e.target == target), None)
     return None if est is None else est.as_error_m
@@ -67,12 +73,17 @@ def test_a_silent_tello_is_lost_and_the_spare_takes_its_target(tmp_path):
     with DemoRun(tmp_path, scenario="paper-experiment-spare", duration_s=70, base_octet=71) as run:
         encircling_for(run, 8.0)
         target, victim = paired_drone(run)
+        spare = spare_drone(run)
+        with run.lock:
+            others = {t: list(p) for t, p in run.state.assignment.items() if t != target}
         run.fault("mute", drone=victim)
         lost = run.wait_for(lambda r: victim not in r.state.assignment.get(target, [victim]), 3.0)
         assert lost is not None and lost <= 1.5, lost
         with run.lock:
             new_pair = run.state.assignment[target]
-        assert "tello5" in new_pair and victim not in new_pair
+            kept = {t: list(p) for t, p in run.state.assignment.items() if t != target}
+        assert spare in new_pair and victim not in new_pair
+        assert kept == others  # the other pairs keep encircling
         back = run.wait_for(lambda r: (as_error(r, target) or 9.0) < 0.5, 20.0)
         assert back is not None, "AS error did not come back under 0.5 m within 20 s"
 
@@ -112,12 +123,13 @@ def test_low_battery_drone_lands_and_is_replaced(tmp_path):
     with DemoRun(tmp_path, scenario="paper-experiment-spare", duration_s=60, base_octet=101) as run:
         encircling_for(run, 8.0)
         target, victim = paired_drone(run)
+        spare = spare_drone(run)
         run.fault("battery", drone=victim, value=12.0)
         landed = run.wait_for(lambda r: r.sim_drone(victim).phase in ("landing", "grounded"), 5.0)
         assert landed is not None
         with run.lock:
             pair = run.state.assignment[target]
-        assert victim not in pair and "tello5" in pair
+        assert victim not in pair and spare in pair
 
 
 def test_garbage_on_every_topic_at_1khz_keeps_the_loop_rate(tmp_path):
@@ -134,9 +146,13 @@ def test_garbage_on_every_topic_at_1khz_keeps_the_loop_rate(tmp_path):
         def spam() -> None:
             rng = np.random.default_rng(5)
             keys = [
-                "gs/gs/range/tello1", "gs/gs/drone/tello2/telemetry", "gs/gs/mocap/ugv1/pose",
-                "gs/gs/drone/tello3/setpoint", "gs/gs/exec/state", "gs/gs/sim/mocap",
-            ]  # fmt: skip
+                "gs/gs/range/tello1",
+                "gs/gs/drone/tello2/telemetry",
+                "gs/gs/mocap/ugv1/pose",
+                "gs/gs/drone/tello3/setpoint",
+                "gs/gs/exec/state",
+                "gs/gs/sim/mocap",
+            ]
             pubs = [run.session.declare_publisher(k) for k in keys]
             junk = [b"", b"{", b'{"type":"range_scan","v":1}', b"\xff\xfe", b'{"x": NaN}']
             t_next = time.monotonic()

@@ -10,10 +10,12 @@ page is observed is described in tests/helpers/ui_browser.py.
 from __future__ import annotations
 
 import asyncio
+import os
 import re
 import shutil
 import socket
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -172,6 +174,10 @@ def test_plots_receive_points(op_page):
     later = ub.plots(op_page)
     for title in PLOT_TITLES:
         assert later[title] > got[title], (title, got, later)
+    # The fake reports no DTSE error and no latency for its first 3 s (NaN in the plot data):
+    # every chart must still have a finite y range, i.e. it draws.
+    ranges = ub.plot_y_ranges(op_page)
+    assert all(lo is not None and hi is not None for lo, hi in ranges.values()), ranges
 
 
 def test_status_panels_show_mission_and_flag_stale_drone(op_page):
@@ -204,8 +210,13 @@ def test_operator_mode_confirm_land_all_reaches_executive(op_page, world):
     op_page.get_by_role("button", name="Cancel").click()
     op_page.get_by_text("Confirm: EMERGENCY STOP").wait_for(state="hidden", timeout=5000)
 
-    land_all.click()
+    # From inside another confirmation, LAND ALL is still one click away.
+    op_page.get_by_role("button", name="Take off").click()
+    dialog = op_page.get_by_role("dialog")
+    op_page.get_by_text("Confirm: Take off").wait_for(timeout=5000)
+    dialog.get_by_role("button", name="LAND ALL").click()
     op_page.get_by_text("Confirm: LAND ALL").wait_for(timeout=5000)
+    assert op_page.get_by_text("Confirm: Take off").count() == 0
     assert not fake.commands, "nothing may be sent before the confirmation"
     op_page.get_by_role("button", name="Confirm").click()
     cmd = fake.wait_command("land_all", timeout_s=10.0)
@@ -214,6 +225,16 @@ def test_operator_mode_confirm_land_all_reaches_executive(op_page, world):
     wait_dom(op_page, '#gs-ack[data-ack="ok"]', "land_all accepted")
     wait_dom(op_page, '#gs-commands [data-action="land_all"]', "ok")
     assert [c.action for c in fake.commands] == ["land_all"]  # the cancelled e-stop never left
+
+    # Land one drone: pick it, confirm, the command names it.
+    op_page.get_by_role("combobox", name="Drone").click()
+    op_page.get_by_role("option", name="d2", exact=True).click()
+    op_page.get_by_role("button", name="Land drone").click()
+    op_page.get_by_text("Confirm: Land drone d2").wait_for(timeout=5000)
+    op_page.get_by_role("dialog").get_by_role("button", name="Confirm").click()
+    cmd = fake.wait_command("land", timeout_s=10.0)
+    assert cmd is not None and cmd.drone == "d2"
+    wait_dom(op_page, '#gs-ack[data-ack="ok"]', "land d2 accepted")
 
 
 def test_second_tab_sees_same_state(browser, uis, op_page, world):
@@ -252,7 +273,9 @@ def test_viewer_only_shows_no_controls(browser, uis):
 
 
 def test_screenshot(op_page, tmp_path):
-    """A screenshot of the running page (tmp dir) and docs/ui.png for the README (≤ 300 KB)."""
+    """A screenshot of the running page (tmp dir), checked to fit the README's 300 KB budget;
+    copied to docs/ui.png when that is missing or ``GS_UPDATE_SCREENSHOT=1`` (so an ordinary
+    test run does not dirty the work tree)."""
     from PIL import Image
 
     op_page.add_style_tag(content=".mantine-Notifications-root{display:none !important}")
@@ -268,7 +291,8 @@ def test_screenshot(op_page, tmp_path):
         small.save(tmp_docs, optimize=True)
     assert tmp_docs.stat().st_size <= 300_000, tmp_docs.stat().st_size
     DOCS_PNG.parent.mkdir(exist_ok=True)
-    shutil.copyfile(tmp_docs, DOCS_PNG)
+    if not DOCS_PNG.exists() or os.environ.get("GS_UPDATE_SCREENSHOT") == "1":
+        shutil.copyfile(tmp_docs, DOCS_PNG)
 
 
 def test_ui_exits_cleanly_on_sigterm(uis):
@@ -315,6 +339,13 @@ def test_cli_defaults_and_errors(tmp_path, capsys):
     )
     cfg = cli.config_from_args(args)
     assert cfg.bus.mode == "client" and cfg.bus.listen == []
+    args = cli.build_parser().parse_args(
+        ["--mission", "paper-experiment", "--set", 'mission.fleet="lab"', "--fleet", "lab2"]
+    )
+    assert cli.config_from_args(args).fleet == "lab2"
+    args = cli.build_parser().parse_args(["--mission", "paper-experiment", "--set", "x.y=1"])
+    with pytest.raises(ConfigError):
+        cli.config_from_args(args)
     assert cli.main(["--mission", "no-such-mission"]) == 2
     assert "scenario" in capsys.readouterr().err
     assert cli.main(["--mission", "paper-experiment", "--operator", "bad/name"]) == 2
@@ -368,6 +399,96 @@ def test_history_and_health():
         assert h.add(float(k), st)
         assert not h.add(float(k) + 0.5, st)  # same state twice: one sample
     x, y = h.arrays("est")
-    assert list(x) == [2.0, 3.0, 4.0] and np.isnan(y).all()
+    # Unknown errors are NaN, except the first point (uPlot breaks on a leading NaN).
+    assert list(x) == [2.0, 3.0, 4.0] and y[0] == 0.0 and np.isnan(y[1:]).all()
+    # Once a series has data, the plot starts where every series with data has started.
+    h = model.History(("t1", "t2"), maxlen=10)
+    for k in range(6):
+        e1 = m.TargetEstimate(
+            target="t1", x=0, y=0, vx=0, vy=0, cov=[0.0] * 16, estimation_error_m=0.1 * k
+        )
+        e2 = m.TargetEstimate(
+            target="t2",
+            x=0,
+            y=0,
+            vx=0,
+            vy=0,
+            cov=[0.0] * 16,
+            estimation_error_m=0.2 if k >= 2 else None,
+        )
+        st = m.stamped(m.ExecutiveState(phase="encircle", estimates=[e1, e2]), src="x", seq=k)
+        h.add(float(k), st)
+    x, y1, y2 = h.arrays("est")
+    assert list(x) == [2.0, 3.0, 4.0, 5.0] and np.isfinite(y1).all() and np.isfinite(y2).all()
     snap = model.LiveState().snapshot()
     assert model.drone_health(snap, "d1").flag == "NO TELEMETRY"
+
+
+def test_drone_health_flags():
+    st = model.LiveState(clock=lambda: 100.0)
+
+    def tel(**kw):
+        base = dict(
+            drone="d1",
+            velocity=m.Vec3(x=0, y=0, z=0),
+            height_m=1.0,
+            yaw_deg=0.0,
+            battery_pct=80,
+            temp_low_c=40.0,
+            temp_high_c=45.0,
+            link_age_s=0.05,
+        )
+        return m.stamped(m.DroneTelemetry(**{**base, **kw}), src="x", seq=0)
+
+    cases = [
+        (tel(), ("ok", "")),
+        (tel(link_state="stale"), ("warn", "STALE")),
+        (tel(link_state="lost"), ("bad", "LOST")),
+        (tel(failsafe="land"), ("bad", "FAILSAFE: land")),
+        (tel(battery_pct=12), ("warn", "LOW BATTERY")),
+    ]
+    for msg, want in cases:
+        st.on_telemetry(msg)
+        h = model.drone_health(st.snapshot(), "d1")
+        assert (h.level, h.flag) == want
+    late = model.LiveState(clock=iter([0.0, 10.0]).__next__)
+    late.on_telemetry(tel())
+    assert model.drone_health(late.snapshot(), "d1").flag == "SILENT 10s"
+
+
+def test_command_without_executive_shows_the_error():
+    from groundstation import bus
+    from groundstation.ui.controls import CommandDispatcher
+
+    with bus.open_session(bus.BusConfig.hub(ub.free_port())) as session:
+        dispatcher = CommandDispatcher(session, "uitest", "alice", timeout_s=0.3)
+        results = []
+        done = threading.Event()
+
+        def on_done(ok: bool, text: str) -> None:
+            results.append((ok, text))
+            done.set()
+
+        dispatcher.submit("land_all", None, on_done)
+        assert done.wait(5.0)
+        dispatcher.close()
+    ok, text = results[0]
+    assert ok is False and "no reply" in text
+    (entry,) = dispatcher.log_entries()
+    assert entry[2] == "land_all" and entry[3] is False
+
+
+def test_websocket_from_another_origin_is_refused(uis):
+    """A page on another web origin cannot open the UI's websocket (no commands, no state)."""
+    import viser
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    url = uis["op"].url.rstrip("/")
+    ws_url = url.replace("http://", "ws://")
+    proto = [f"viser-v{viser.__version__}"]
+    with pytest.raises(InvalidStatus) as refused:
+        connect(ws_url, origin="http://evil.example", subprotocols=proto, open_timeout=5).close()
+    assert refused.value.response.status_code == 403
+    with connect(ws_url, origin=url, subprotocols=proto, open_timeout=5) as ok:
+        assert ok.recv(timeout=10)  # the UI's own origin gets the scene

@@ -90,15 +90,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _bus_config(args: argparse.Namespace, sc: Scenario) -> bus.BusConfig:
-    mode = args.bus_mode or sc.bus.mode
-    for endpoint in args.connect:
-        bus.validate_endpoint(endpoint, "--connect")
-    connect = list(args.connect) or list(sc.bus.connect)
-    if mode == "client":
-        return bus.BusConfig.client(connect, prefix="bus")
-    if not connect:
-        return bus.BusConfig.peer(sc.bus.hub_port, prefix="bus")
-    return bus.BusConfig(mode="peer", connect=connect, listen=[bus.LOOPBACK_ANY_PORT], prefix="bus")
+    return bus.process_config(
+        args.bus_mode,
+        args.connect,
+        default_mode=sc.bus.mode,
+        default_connect=sc.bus.connect,
+        hub_port=sc.bus.hub_port,
+    )
 
 
 def make_source(

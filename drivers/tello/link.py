@@ -636,12 +636,35 @@ class TelloFleetLink:
             raise
 
     def land(self, drone_id: str) -> None:
-        """Automatic landing; returns on `ok` (sent on touchdown), else raises."""
+        """Automatic landing; returns on `ok` (sent on touchdown), else raises.
+
+        On a lossy link the `ok` can be lost after touchdown (and a repeated `land` is refused):
+        a drone whose own state then shows it on the ground (height <= 0.1 m, ToF <= 0.3 m) has
+        landed too.
+        """
         d = self._drone(drone_id)
-        self._command(d, "land", self.motion_timeout_s)
+        try:
+            self._command(d, "land", self.motion_timeout_s)
+        except LinkError:
+            if not self._wait_grounded(d, self.motion_timeout_s):
+                raise
+            log.warning("%s: land not acknowledged, but its state shows it on the ground", d.id)
         with d.cond:
             d.flying = False
             d.target = None
+
+    def _wait_grounded(self, d: _Drone, timeout_s: float) -> bool:
+        def grounded() -> bool:
+            st = d.state
+            return (
+                st is not None
+                and self._clock() - st.received_at < 0.5
+                and st.height_m <= 0.1
+                and (st.tof_m is None or st.tof_m <= 0.3)
+            )
+
+        with d.cond:
+            return d.cond.wait_for(grounded, timeout_s)
 
     def emergency(self, drone_id: str) -> None:
         """Stop the motors. Sent at once even if another request is waiting; then waits for ok."""
@@ -719,9 +742,15 @@ class TelloFleetLink:
                 if d.state is not None:
                     yaw = d.state.yaw_deg
         rc = velocity_to_rc(
-            vx, vy, vz, yaw_rate_dps, yaw_deg=yaw, stick_per_mps=self.stick_per_mps,
-            stick_per_mps_z=self.stick_per_mps_z, stick_per_dps=self.stick_per_dps,
-        )  # fmt: skip
+            vx,
+            vy,
+            vz,
+            yaw_rate_dps,
+            yaw_deg=yaw,
+            stick_per_mps=self.stick_per_mps,
+            stick_per_mps_z=self.stick_per_mps_z,
+            stick_per_dps=self.stick_per_dps,
+        )
         if rc is None:
             return self.send_rc(drone_id, math.nan, 0, 0, 0)
         return self.send_rc(drone_id, *rc)

@@ -344,14 +344,18 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mission", required=True, help="mission .toml or built-in scenario name")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--connect", action="append", default=[], help="hub/router endpoint")
-    p.add_argument("--bus-mode", choices=["peer", "client"], default="peer")
+    p.add_argument("--bus-mode", choices=["peer", "client"], help="default: the mission's")
     p.add_argument("--fleet", help="key prefix (default: mission.fleet)")
 
 
-def bus_config(args: argparse.Namespace) -> bus.BusConfig:
-    if args.bus_mode == "client":
-        return bus.BusConfig(mode="client", connect=list(args.connect), listen=[])
-    return bus.BusConfig(connect=list(args.connect) or [bus.DEFAULT_HUB_ENDPOINT])
+def bus_config(args: argparse.Namespace, mission: Scenario) -> bus.BusConfig:
+    return bus.process_config(
+        args.bus_mode,
+        args.connect,
+        default_mode=mission.bus.mode,
+        default_connect=mission.bus.connect,
+        hub_port=mission.bus.hub_port,
+    )
 
 
 def install_stop_signals(stop: threading.Event) -> None:
@@ -374,7 +378,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         mission = load_scenario(args.mission, args.set)
         addresses = drone_addresses(mission, args.loopback_base)
-        with bus.open_session(bus_config(args)) as session:
+        with bus.open_session(bus_config(args, mission)) as session:
             node = TelloDriverNode(
                 mission,
                 addresses,

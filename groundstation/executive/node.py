@@ -426,6 +426,7 @@ class Executive:
             self.grounded[drone] = why
             self._warn(f"{drone}: {why}: {action}")
             self.pipeline.set_available(self.drone_ids.index(drone), False)
+            self._reassign_needed = True  # its target goes back to auction
         if now - self.last_resend.get(drone, -1e9) > RESEND_S:
             # Re-sent only once the previous request has ended (failed or timed out): a
             # command the drone may still apply is never sent twice.
@@ -471,7 +472,7 @@ class Executive:
         if self._reassign_needed or not np.array_equal(available, pipe.available):
             for i in range(self.n):
                 pipe.set_available(i, bool(available[i]))
-            result = pipe.assign(self.pos, frame, self.rng)
+            result = pipe.reassign(self.pos, frame, self.rng)
             self.cbaa_rounds = result.rounds
             self._reassign_needed = False
             self._warn(
@@ -723,7 +724,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     install_stop_signals(stop)
     try:
         mission = load_scenario(args.mission, args.set)
-        with bus.open_session(bus_config(args)) as session:
+        with bus.open_session(bus_config(args, mission)) as session:
             ex = Executive(
                 mission,
                 session,

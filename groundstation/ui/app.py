@@ -131,6 +131,40 @@ def disable_share_tunnel(server: viser.ViserServer) -> list[str]:
     return done
 
 
+def _free_tcp_port(host: str) -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind((host, 0))
+        return int(sock.getsockname()[1])
+
+
+def restrict_websocket_origins(allowed: list[str]) -> None:
+    """Refuse websocket handshakes whose Origin header is not one of `allowed` (HTTP 403).
+
+    A web page on another origin could otherwise open ``ws://127.0.0.1:PORT`` from the
+    operator's own browser and drive the UI (websockets have no same-origin policy). viser has no
+    hook for this, so the UI process wraps ``websockets.asyncio.server.serve`` (which viser calls
+    through the module) to pass websockets' own ``origins`` check; clients that send no Origin
+    (not a browser) are still accepted. Process-wide: the UI is a process of its own.
+    """
+    import websockets.asyncio.server as ws_server
+
+    original = getattr(ws_server.serve, "__wrapped_serve__", ws_server.serve)
+
+    def serve(*args: Any, **kwargs: Any) -> Any:
+        kwargs.setdefault("origins", [*allowed, None])
+        return original(*args, **kwargs)
+
+    serve.__wrapped_serve__ = original  # type: ignore[attr-defined]
+    ws_server.serve = serve  # type: ignore[assignment]
+
+
+def allowed_origins(host: str, port: int) -> list[str]:
+    names = {host, "127.0.0.1", "localhost"} if host in ("127.0.0.1", "localhost") else {host}
+    return sorted(f"http://{name}:{port}" for name in names)
+
+
 class UiApp:
     """Opens the bus and the viser server; :meth:`close` undoes both."""
 
@@ -153,6 +187,7 @@ class UiApp:
         self._clients_lock = threading.Lock()
         self._html: dict[str, viser.GuiHtmlHandle] = {}
         self._html_cache: dict[str, str] = {}
+        self._html_lock = threading.Lock()
         self._plots: dict[str, viser.GuiUplotHandle] = {}
         self._t0 = time.monotonic()
         self.ticks = 0
@@ -180,12 +215,14 @@ class UiApp:
         self._watch = bus.watch_alive(s, keys.alive(fleet, "executive"), st.on_alive)
         self._token = bus.declare_alive(s, keys.alive(fleet, PROCESS_NAME))
 
+        port = cfg.port or _free_tcp_port(cfg.host)  # the origin check needs the port up front
+        restrict_websocket_origins(allowed_origins(cfg.host, port))
         server = viser.ViserServer(
-            host=cfg.host, port=cfg.port, label=f"Encirclement · {fleet}", verbose=False
+            host=cfg.host, port=port, label=f"Encirclement · {fleet}", verbose=False
         )
         self.server = server
         disable_share_tunnel(server)
-        if cfg.port != 0 and server.get_port() != cfg.port:
+        if server.get_port() != port:
             raise ConfigError("--port", f"port {cfg.port} was taken while starting")
         server.gui.configure_theme(control_width="large", show_share_button=False, show_logo=False)
         # Shadows cost a lot in software-rendered browsers and add nothing to an overview.
@@ -211,9 +248,9 @@ class UiApp:
     def _set_camera(self, server: viser.ViserServer) -> None:
         xmin, xmax, ymin, ymax = self.mission.bounds
         cx, cy = (xmin + xmax) / 2.0, (ymin + ymax) / 2.0
-        span = max(xmax - xmin, ymax - ymin, 4.0)
-        server.initial_camera.look_at = (cx, cy + 0.05 * span, 0.3)
-        server.initial_camera.position = (cx, cy - 0.7 * span, 0.62 * span)
+        span = max(xmax - xmin, ymax - ymin, 6.0)
+        server.initial_camera.look_at = (cx, cy + 0.05 * span, 0.5)
+        server.initial_camera.position = (cx, cy - 0.7 * span, 0.6 * span)
         server.initial_camera.up = (0.0, 0.0, 1.0)
 
     def _build_gui(self, server: viser.ViserServer) -> None:
@@ -294,14 +331,19 @@ class UiApp:
 
     def _refresh_command_log(self) -> None:
         if self.dispatcher is not None and "commands" in self._html:
-            self._set_html("commands", panels.command_log_html(self.dispatcher.log_entries()))
+            with self._html_lock:  # build and set under one lock: the newest log wins
+                content = panels.command_log_html(self.dispatcher.log_entries())
+                self._html_cache["commands"] = content
+                self._html["commands"].content = content
 
     # -- render loop -------------------------------------------------------------------------
 
     def _set_html(self, key: str, content: str) -> None:
-        if self._html_cache.get(key) != content:
-            self._html_cache[key] = content
-            self._html[key].content = content
+        # Called by the render thread and by command workers (the command log).
+        with self._html_lock:
+            if self._html_cache.get(key) != content:
+                self._html_cache[key] = content
+                self._html[key].content = content
 
     def _render_loop(self) -> None:
         try:

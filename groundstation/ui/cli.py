@@ -2,7 +2,7 @@
 
     python -m groundstation.ui --mission FILE_OR_NAME [--connect ENDPOINT ...]
         [--bus-mode peer|client] [--fleet F] [--host 127.0.0.1] [--port 8080]
-        [--viewer-only] [--operator NAME]
+        [--viewer-only] [--operator NAME] [--set SECTION.KEY=VALUE ...] [--rate HZ]
 
 Without ``--connect`` the mission's ``[bus]`` section decides: a peer of the hub on
 ``tcp/127.0.0.1:<bus.hub_port>``, or a client of ``bus.connect``. Prints
@@ -13,6 +13,7 @@ the Zenoh session and exit 0. Configuration errors exit 2 with one line naming t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import signal
 import sys
@@ -32,6 +33,12 @@ def build_parser() -> argparse.ArgumentParser:
         "operator commands to the executive.",
     )
     p.add_argument("--mission", required=True, help="mission/scenario .toml or built-in name")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help="override a mission parameter (as for the other processes), repeatable",
+    )
     p.add_argument(
         "--connect",
         action="append",
@@ -62,23 +69,18 @@ def config_from_args(args: argparse.Namespace):  # -> UiConfig
     from groundstation.ui.app import UiConfig
     from groundstation.ui.model import MissionInfo
 
-    sc = load_scenario(args.mission)
+    sc = load_scenario(args.mission, list(args.set or []))
     mission = MissionInfo.from_scenario(sc)
     if args.fleet is not None:
         keys.check_id(args.fleet, "--fleet")
-        mission = type(mission)(**{**mission.__dict__, "fleet": args.fleet})
-    mode = args.bus_mode or sc.bus.mode
-    connect = list(args.connect or [])
-    if not connect:
-        connect = list(sc.bus.connect) if mode == "client" else []
-        if mode == "peer" and not connect:
-            connect = [f"tcp/127.0.0.1:{sc.bus.hub_port}"]
-    for i, e in enumerate(connect):
-        bus.validate_endpoint(e, f"--connect[{i}]")
-    if mode == "client":
-        bus_cfg = bus.BusConfig.client(connect)
-    else:
-        bus_cfg = bus.BusConfig(mode="peer", connect=connect, listen=[bus.LOOPBACK_ANY_PORT])
+        mission = dataclasses.replace(mission, fleet=args.fleet)
+    bus_cfg = bus.process_config(
+        args.bus_mode,
+        args.connect or [],
+        default_mode=sc.bus.mode,
+        default_connect=sc.bus.connect,
+        hub_port=sc.bus.hub_port,
+    )
     if not 0 <= args.port <= 65535:
         raise ConfigError("--port", f"{args.port} is not in 0-65535")
     if not 0.5 <= args.rate <= 60:

@@ -2,7 +2,8 @@
 
 Every tab gets its own (client-scoped) "Operator" folder with an *Operator mode* checkbox, off
 on every new connection. Switching it on shows LAND ALL and EMERGENCY STOP at the top (always
-one click plus a confirm away), then connect / preflight / take off / start encirclement, land
+one click plus a confirm away, also from inside any other confirmation), then connect /
+preflight / take off / start encirclement, land
 one drone, reset. Each button opens a modal in that tab only (Confirm / Cancel); Confirm sends
 one :class:`~groundstation.messages.OperatorCommand` as a Zenoh query through
 :class:`CommandDispatcher` on a worker thread (never on viser's callback threads, never a
@@ -68,6 +69,9 @@ ACTIONS: dict[str, ActionSpec] = {
         ),
     )
 }
+
+ESSENTIAL = ("land_all", "emergency_stop")
+"""Always at the top of the operator folder, and inside every other confirmation."""
 
 CommandLogEntry = tuple[float, str, str, bool | None, str]
 
@@ -183,13 +187,13 @@ class ClientControls:
             )
             self.buttons: list[viser.GuiButtonHandle] = []
             self.essential: list[viser.GuiButtonHandle] = []
-            for action in ("land_all", "emergency_stop"):
+            for action in ESSENTIAL:
                 self.essential.append(self._button(action))
             self.divider = gui.add_divider(visible=False)
             for action in ("connect", "preflight", "takeoff", "start"):
                 self.buttons.append(self._button(action))
-            options = list(drone_ids) or ["-"]
-            self.drone = gui.add_dropdown("Drone", options, visible=False)
+            self._drone_options = list(drone_ids) or ["-"]
+            self.drone = gui.add_dropdown("Drone", self._drone_options, visible=False)
             self.buttons.append(self._button("land"))
             self.buttons.append(self._button("reset"))
             self.ack = gui.add_html(panels.no_ack_html(), visible=False)
@@ -230,8 +234,8 @@ class ClientControls:
             self._close_modal()
             spec = ACTIONS[action]
             drone = str(self.drone.value) if action == "land" else None
-            if action == "land" and not m.is_valid_id(drone):
-                return
+            if action == "land" and (drone not in self._drone_options or not m.is_valid_id(drone)):
+                return  # a value the dropdown never offered
             what = spec.label if drone is None else f"{spec.label} {drone}"
             gui = self.client.gui
             modal = gui.add_modal(f"Confirm: {what}")
@@ -243,6 +247,13 @@ class ClientControls:
                 )
                 confirm = gui.add_button("Confirm", color=spec.color)
                 cancel = gui.add_button("Cancel", color="gray")
+                if action not in ESSENTIAL:
+                    # The modal covers the panel: keep LAND ALL / EMERGENCY STOP one click
+                    # (plus their own confirmation) away while it is open.
+                    gui.add_divider()
+                    for other in ESSENTIAL:
+                        btn = gui.add_button(ACTIONS[other].label, color=ACTIONS[other].color)
+                        btn.on_click(lambda _e, a=other: self._on_click(a))
             self._modal = modal
 
             def on_confirm(_: Any) -> None:

@@ -109,7 +109,7 @@ class MissionInfo:
         if arena is not None:
             xs += [arena[0], arena[1]]
             ys += [arena[2], arena[3]]
-        margin = 1.5
+        margin = 1.0
         bounds = (min(xs) - margin, max(xs) + margin, min(ys) - margin, max(ys) + margin)
         return cls(
             name=sc.name,  # type: ignore[attr-defined]
@@ -183,8 +183,6 @@ class LiveState:
         self._counts = {"exec_state": 0, "telemetry": 0, "pose": 0, "sim_truth": 0}
         self.stats = m.DecodeStats("ui")
         """Decode/callback counters shared by all UI subscriptions."""
-        self.changed = threading.Event()
-        """Set on every accepted message (the render thread may wait on it)."""
 
     # Zenoh-thread side (keep short).
     def on_exec_state(self, msg: m.ExecutiveState) -> None:
@@ -192,28 +190,24 @@ class LiveState:
         with self._lock:
             self._exec, self._exec_rx = msg, now
             self._counts["exec_state"] += 1
-        self.changed.set()
 
     def on_telemetry(self, msg: m.DroneTelemetry) -> None:
         now = self._clock()
         with self._lock:
             self._telemetry[msg.drone] = (msg, now)
             self._counts["telemetry"] += 1
-        self.changed.set()
 
     def on_pose(self, msg: m.Pose) -> None:
         now = self._clock()
         with self._lock:
             self._poses[msg.body] = (msg, now)
             self._counts["pose"] += 1
-        self.changed.set()
 
     def on_truth(self, msg: m.SimTruth) -> None:
         now = self._clock()
         with self._lock:
             self._truth, self._truth_rx = msg, now
             self._counts["sim_truth"] += 1
-        self.changed.set()
 
     def on_alive(self, key: str, alive: bool) -> None:
         with self._lock:
@@ -380,6 +374,19 @@ def unit_circle_segments(n: int = 64) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 
 
+def _pin_first(y: np.ndarray) -> np.ndarray:
+    """uPlot computes a NaN y-range (and draws nothing, for every series of the chart) when a
+    series *starts* with NaN (viser sends float64 arrays, so there is no null for a gap; a NaN
+    later on is skipped, the line joins across it). A leading NaN left after trimming (a series
+    with no data at all, or a gap at the window's start) becomes the series' first known value,
+    or 0."""
+    if y.size and math.isnan(y[0]):
+        finite = y[np.isfinite(y)]
+        y = y.copy()
+        y[0] = float(finite[0]) if finite.size else 0.0
+    return y
+
+
 @dataclass
 class History:
     """Rolling samples for the plots (NaN where a value is unknown)."""
@@ -442,7 +449,12 @@ class History:
             ys = [self.lat_p50, self.lat_p99, self.loop_p99]
         else:
             raise ValueError(which)
-        return (x, *(np.asarray(y, dtype=np.float64) for y in ys))
+        arrs = [np.asarray(y, dtype=np.float64) for y in ys]
+        # Start the plot where every series that has data has started (at start-up the errors
+        # and latencies are unknown for a while; see _pin_first for why NaN cannot lead).
+        firsts = [int(np.argmax(np.isfinite(y))) for y in arrs if np.isfinite(y).any()]
+        start = max(firsts, default=0)
+        return (x[start:], *(_pin_first(y[start:]) for y in arrs))
 
 
 @dataclass

@@ -49,7 +49,7 @@ from groundstation.ui.model import (
 TRAIL_POINTS = 25
 """Points per drone trail (sampled every TRAIL_PERIOD_S: 5 s of history)."""
 TRAIL_PERIOD_S = 0.2
-PILLAR_HEIGHT_M = 2.5
+PILLAR_HEIGHT_M = 2.0
 _GRID_MAJOR = (150, 150, 150)
 _GRID_MINOR = (215, 215, 215)
 _CIRCLE = unit_circle_segments(64)
@@ -291,7 +291,7 @@ class SceneView:
             )
             self.obstacles[oid] = _Obstacle(pillar, safety)
             return
-        ob.pillar.position = (x, y, PILLAR_HEIGHT_M / 2.0)
+        set_position(ob.pillar, (x, y, PILLAR_HEIGHT_M / 2.0))
         if abs(ob.pillar.radius - r) > 1e-6:
             ob.pillar.radius = r
         s = radius + self._r_safe

@@ -33,6 +33,9 @@ class DemoRun:
         base_octet: int = 61,
         overrides: tuple[str, ...] = (),
         fleet: str = "gs",
+        headless: bool = True,
+        ui_port: int | None = None,
+        extra: tuple[str, ...] = (),
     ) -> None:
         self.tmp = tmp
         self.hub = free_port()
@@ -40,12 +43,27 @@ class DemoRun:
         self.log_dir = tmp / "logs"
         self.fleet = fleet
         self.duration_s = duration_s
+        self.ui_port = ui_port
         self.argv = [
-            sys.executable, "-m", "groundstation.cli", "demo", "--headless",
-            "--scenario", scenario, "--duration", str(duration_s),
-            "--report", str(self.report_path), "--hub-port", str(self.hub),
-            "--base-octet", str(base_octet), "--log-dir", str(self.log_dir),
-        ]  # fmt: skip
+            sys.executable,
+            "-m",
+            "groundstation.cli",
+            "demo",
+            *(["--headless"] if headless else ["--ui-port", str(ui_port)]),
+            *extra,
+            "--scenario",
+            scenario,
+            "--duration",
+            str(duration_s),
+            "--report",
+            str(self.report_path),
+            "--hub-port",
+            str(self.hub),
+            "--base-octet",
+            str(base_octet),
+            "--log-dir",
+            str(self.log_dir),
+        ]
         for item in overrides:
             self.argv += ["--set", item]
         self.lock = threading.Lock()

@@ -216,3 +216,21 @@ def plots(page) -> dict[str, int]:
             return out;
         }"""
     )
+
+
+def plot_y_ranges(page) -> dict[str, list[float | None]]:
+    """Title → [y min, y max] of every uPlot chart (None when uPlot's range is not finite,
+    e.g. a series starting with NaN: then it draws nothing)."""
+    return page.evaluate(
+        """() => {
+            const reg = (window.__viserTestpoints || {}).uplots || {};
+            const out = {};
+            for (const tp of Object.values(reg)) {
+                const el = tp.chart.root.querySelector('.u-title');
+                const y = tp.chart.scales.y || {};
+                const f = (v) => (Number.isFinite(v) ? v : null);
+                out[el ? el.textContent : '?'] = [f(y.min), f(y.max)];
+            }
+            return out;
+        }"""
+    )

@@ -219,7 +219,9 @@ class FakeExecutive:
                     cov=cov,
                     true_x=tx,
                     true_y=ty,
-                    estimation_error_m=math.hypot(ex - tx, ey - ty),
+                    # No truth-based error for the first seconds (like a real start-up):
+                    # the UI must plot the gap.
+                    estimation_error_m=math.hypot(ex - tx, ey - ty) if t > 3.0 else None,
                     as_error_m=0.05 + 0.03 * abs(math.sin(0.7 * t + i)),
                 )
             )
@@ -298,8 +300,8 @@ class FakeExecutive:
                 ],
                 preset_radius_m=RHO_M,
                 safety_radius_m=R_SAFE_M,
-                latency_ms_p50=18.0 + 2.0 * math.sin(t),
-                latency_ms_p99=31.0 + 5.0 * math.sin(0.4 * t),
+                latency_ms_p50=18.0 + 2.0 * math.sin(t) if t > 3.0 else None,
+                latency_ms_p99=31.0 + 5.0 * math.sin(0.4 * t) if t > 3.0 else None,
             )
         )
 

@@ -1,0 +1,105 @@
+"""The shipped multi-machine set-up (README, "Deployment"): router + usrpwd + ACL, as shipped."""
+
+import queue
+import shutil
+import threading
+from pathlib import Path
+
+import pytest
+
+from groundstation import bus, keys
+from groundstation import messages as m
+from groundstation.launcher import free_port
+from groundstation.router import run_router
+
+DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+FLEET = "lab"
+WAIT = 10.0
+FAST = {"scouting/delay": 50}
+
+
+@pytest.fixture
+def router(tmp_path):
+    creds = tmp_path / "creds.txt"
+    shutil.copy(DEPLOY / "router-credentials.example", creds)
+    port = free_port()
+    stop, ready = threading.Event(), threading.Event()
+    result: queue.Queue = queue.Queue()
+    thread = threading.Thread(
+        target=lambda: result.put(
+            run_router(
+                [f"tcp/127.0.0.1:{port}"],
+                stop_event=stop,
+                ready=ready,
+                credentials_file=creds,
+                acl=(DEPLOY / "acl.json5").read_text(),
+                overrides=FAST,
+            )
+        ),
+        daemon=True,
+    )
+    thread.start()
+    assert ready.wait(WAIT)
+    yield f"tcp/127.0.0.1:{port}"
+    stop.set()
+    thread.join(WAIT)
+
+
+def client(endpoint, user, password):
+    return bus.open_session(bus.BusConfig.client([endpoint], user=user, password=password))
+
+
+def test_wrong_credentials_cannot_connect(router):
+    for user, password in (("operator", "wrong"), ("mallory", "x"), (None, None)):
+        with pytest.raises(bus.BusError):
+            client(router, user, password)
+
+
+def test_viewer_command_and_setpoint_are_dropped_operator_ones_pass(router):
+    with (
+        client(router, "operator", "change-me-operator") as op,
+        client(router, "viewer", "change-me-viewer") as viewer,
+    ):
+        got: queue.Queue = queue.Queue()
+        op.declare_subscriber(keys.everything(FLEET), lambda s: got.put(str(s.key_expr)))
+        probe = viewer.declare_publisher(keys.exec_state(FLEET))
+        matched = threading.Event()
+        listener = probe.declare_matching_listener(
+            lambda st: matched.set() if st.matching else None
+        )
+        assert matched.wait(WAIT)
+        listener.undeclare()
+        viewer.put(keys.setpoint(FLEET, "tello1"), b"denied")
+        viewer.put(keys.operator_command(FLEET), b"denied")
+        probe.put(b"allowed")  # same link, sent after: arrives, so the denied ones would have
+        assert got.get(timeout=WAIT) == keys.exec_state(FLEET)
+        assert got.empty()
+
+        # A viewer's operator command (a query) gets no answer; the operator's does.
+        bus.serve(
+            op,
+            keys.operator_command(FLEET),
+            m.OperatorCommand,
+            lambda c: m.OperatorAck(request_id=c.request_id, ok=True),
+            src="executive",
+        )
+        cmd = m.OperatorCommand(action="land_all", request_id="r1", operator="someone")
+        as_viewer = bus.Requester(
+            viewer,
+            keys.operator_command(FLEET),
+            m.OperatorCommand,
+            m.OperatorAck,
+            src="ui",
+            timeout_s=2.0,
+        )
+        as_operator = bus.Requester(
+            op,
+            keys.operator_command(FLEET),
+            m.OperatorCommand,
+            m.OperatorAck,
+            src="ui",
+            timeout_s=5.0,
+        )
+        assert as_operator.wait_for_server(WAIT)
+        assert as_operator.request(cmd) is not None
+        assert as_viewer.request(cmd) is None
