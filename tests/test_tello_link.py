@@ -162,7 +162,7 @@ def test_reply_arriving_when_nobody_waits_is_cleared() -> None:
         fake.reply_delay_s = 0.0
         fake.reply_error = True
         with pytest.raises(CommandRejected):
-            link.land("d0")
+            link.takeoff("d0")  # (land is idempotent: a grounded drone has landed)
         assert link.stats("d0").stale_replies == 1
 
 
