@@ -16,6 +16,7 @@ work in every phase.
 from __future__ import annotations
 
 import argparse
+import array
 import collections
 import json
 import logging
@@ -52,16 +53,17 @@ class _Inputs:
     scans: dict[str, tuple[float, m.RangeScan]] = field(default_factory=dict)  # mono receipt
     telemetry: dict[str, tuple[float, m.DroneTelemetry]] = field(default_factory=dict)
     target_truth: dict[str, tuple[float, m.Pose]] = field(default_factory=dict)
-    latency_ms: list[float] = field(default_factory=list)
+    latency_ms: array.array = field(default_factory=lambda: array.array("d"))
 
 
 @dataclass
 class _Record:
-    """What the report needs, accumulated over the encirclement phase."""
+    """What the report needs, accumulated over the encirclement phase (flat float64 buffers:
+    8 bytes a value, so a long mission costs ~1 MB an hour per target)."""
 
-    est_err: list[np.ndarray] = field(default_factory=list)
-    as_err: list[np.ndarray] = field(default_factory=list)
-    periods_s: list[float] = field(default_factory=list)
+    est_err: array.array = field(default_factory=lambda: array.array("d"))  # M per tick
+    as_err: array.array = field(default_factory=lambda: array.array("d"))
+    periods_s: array.array = field(default_factory=lambda: array.array("d"))
     min_sep: float = float("inf")
     min_clear: float = float("inf")
     collisions: int = 0
@@ -510,8 +512,8 @@ class Executive:
                 as_err[j] = np.linalg.norm(
                     (self.pos[i, :2] - truth[j]) + (self.pos[g, :2] - truth[j])
                 )
-        self.record.est_err.append(err)
-        self.record.as_err.append(as_err)
+        self.record.est_err.extend(err.tolist())
+        self.record.as_err.extend(as_err.tolist())
         live = np.all(np.isfinite(self.pos), axis=1)
         p = self.pos[live, :2]
         r_safe = self.mission.controller.r_safe_m
@@ -547,10 +549,14 @@ class Executive:
         truth = {self.target_bodies[b]: p for b, (_, p) in self.inputs.target_truth.items()}
         estimates = []
         last_err = (
-            self.record.est_err[-1] if self.record.est_err and self.phase == "encircle" else None
+            np.array(self.record.est_err[-self.m :])
+            if self.record.est_err and self.phase == "encircle"
+            else None
         )
         last_as = (
-            self.record.as_err[-1] if self.record.as_err and self.phase == "encircle" else None
+            np.array(self.record.as_err[-self.m :])
+            if self.record.as_err and self.phase == "encircle"
+            else None
         )
         for j, tid in enumerate(self.target_ids):
             if not est.initialised[j]:
@@ -594,8 +600,8 @@ class Executive:
                     status=status,
                 )
             )
-        periods = self.record.periods_s[-200:]
-        lat = self.inputs.latency_ms[-2000:]
+        periods = list(self.record.periods_s[-200:])
+        lat = list(self.inputs.latency_ms[-2000:])
         self._state.put(
             m.ExecutiveState(
                 phase=self.phase,
@@ -630,10 +636,10 @@ class Executive:
     def report(self) -> dict[str, Any]:
         with self.lock:
             rec = self.record
-            est = np.array(rec.est_err).reshape(-1, self.m)
-            as_err = np.array(rec.as_err).reshape(-1, self.m)
-            periods = np.array(rec.periods_s)
-            lat = np.array(self.inputs.latency_ms)
+            est = np.frombuffer(rec.est_err, dtype=float).copy().reshape(-1, self.m)
+            as_err = np.frombuffer(rec.as_err, dtype=float).copy().reshape(-1, self.m)
+            periods = np.frombuffer(rec.periods_s, dtype=float).copy()
+            lat = np.frombuffer(self.inputs.latency_ms, dtype=float).copy()
             pairs = self.pipeline.pairs
             a = self.pipeline.last_assignment
             return {
