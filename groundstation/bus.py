@@ -645,6 +645,31 @@ def subscribe(
 # ---------------------------------------------------------------------------------------------
 
 
+def wait_for_queryable(session: zenoh.Session, key: str, timeout_s: float = 5.0) -> bool:
+    """Wait until this session knows a queryable matching `key` (event-driven, a matching
+    listener on a querier). False on timeout."""
+    matched = threading.Event()
+
+    def on_status(st: Any) -> None:
+        if getattr(st, "matching", False):
+            matched.set()
+
+    querier = session.declare_querier(key)
+    try:
+        listener = querier.declare_matching_listener(on_status)
+        try:
+            status: Any = querier.matching_status
+            if bool(getattr(status, "matching", status)):
+                return True
+            return matched.wait(timeout_s)
+        finally:
+            with contextlib.suppress(Exception):
+                listener.undeclare()
+    finally:
+        with contextlib.suppress(Exception):
+            querier.undeclare()
+
+
 class Requester(Generic[_Req, _Rep]):
     """Sends request messages as Zenoh queries and returns the (validated) reply.
 
@@ -719,26 +744,7 @@ class Requester(Generic[_Req, _Rep]):
 
     def wait_for_server(self, timeout_s: float = 5.0) -> bool:
         """Wait until a queryable matching the key is known (event-driven). False on timeout."""
-        matched = threading.Event()
-
-        def on_status(st: Any) -> None:
-            if getattr(st, "matching", False):
-                matched.set()
-
-        querier = self._session.declare_querier(self.key)
-        try:
-            listener = querier.declare_matching_listener(on_status)
-            try:
-                status: Any = querier.matching_status
-                if bool(getattr(status, "matching", status)):
-                    return True
-                return matched.wait(timeout_s)
-            finally:
-                with contextlib.suppress(Exception):
-                    listener.undeclare()
-        finally:
-            with contextlib.suppress(Exception):
-                querier.undeclare()
+        return wait_for_queryable(self._session, self.key, timeout_s)
 
     def request(self, msg: _Req, *, timeout_s: float | None = None) -> _Rep | None:
         """Send `msg`; return the first valid reply or None (timeout, no responder, error)."""

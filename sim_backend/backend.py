@@ -49,7 +49,6 @@ import argparse
 import contextlib
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -63,6 +62,7 @@ import zenoh
 from groundstation import bus, keys
 from groundstation import messages as m
 from groundstation.errors import ConfigError, GroundStationError
+from groundstation.process import stop_on_signals
 from groundstation.scenario import Scenario, load_scenario
 from sim_backend.fake_tello import FakeTelloFleet
 from sim_backend.tello_model import TelloModelParams
@@ -198,26 +198,7 @@ def request_fault(
 
 def wait_for_fault_server(session: zenoh.Session, fleet: str, timeout_s: float = 5.0) -> bool:
     """Wait until this session knows the backend's fault queryable (event-driven)."""
-    matched = threading.Event()
-
-    def on_status(st: Any) -> None:
-        if getattr(st, "matching", False):
-            matched.set()
-
-    querier = session.declare_querier(fault_key(fleet))
-    try:
-        listener = querier.declare_matching_listener(on_status)
-        try:
-            status: Any = querier.matching_status
-            if bool(getattr(status, "matching", status)):
-                return True
-            return matched.wait(timeout_s)
-        finally:
-            with contextlib.suppress(Exception):
-                listener.undeclare()
-    finally:
-        with contextlib.suppress(Exception):
-            querier.undeclare()
+    return bus.wait_for_queryable(session, fault_key(fleet), timeout_s)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -667,13 +648,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(asctime)s %(name)s %(levelname)s: %(message)s",
         stream=sys.stderr,
     )
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_on_signals()
     try:
         scenario = load_scenario(args.mission, args.set)
         fleet = keys.check_id(args.fleet or scenario.mission.fleet, "--fleet")

@@ -20,7 +20,6 @@ import argparse
 import contextlib
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -39,6 +38,7 @@ from drivers.mocap.sources import (
 from groundstation import bus, keys
 from groundstation import messages as m
 from groundstation.errors import ConfigError, GroundStationError
+from groundstation.process import stop_on_signals
 from groundstation.scenario import Scenario, load_scenario
 
 log = logging.getLogger("drivers.mocap")
@@ -201,13 +201,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(asctime)s %(name)s %(levelname)s: %(message)s",
         stream=sys.stderr,
     )
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_on_signals()
     try:
         sc = load_scenario(args.mission, args.set)
         fleet = keys.check_id(args.fleet or sc.mission.fleet, "--fleet")

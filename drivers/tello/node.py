@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import collections
 import logging
-import signal
 import sys
 import threading
 import time
@@ -31,6 +30,7 @@ from drivers.tello.watchdog import SetpointWatchdog
 from groundstation import bus, keys
 from groundstation import messages as m
 from groundstation.errors import GroundStationError, LinkError
+from groundstation.process import add_bus_arguments, bus_config, stop_on_signals
 from groundstation.scenario import Scenario, load_scenario
 
 log = logging.getLogger("drivers.tello")
@@ -340,29 +340,6 @@ def drone_addresses(mission: Scenario, loopback_base: int | None) -> dict[str, s
     return {d.id: d.address for d in mission.drones}  # type: ignore[misc]
 
 
-def add_bus_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mission", required=True, help="mission .toml or built-in scenario name")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--connect", action="append", default=[], help="hub/router endpoint")
-    p.add_argument("--bus-mode", choices=["peer", "client"], help="default: the mission's")
-    p.add_argument("--fleet", help="key prefix (default: mission.fleet)")
-
-
-def bus_config(args: argparse.Namespace, mission: Scenario) -> bus.BusConfig:
-    return bus.process_config(
-        args.bus_mode,
-        args.connect,
-        default_mode=mission.bus.mode,
-        default_connect=mission.bus.connect,
-        hub_port=mission.bus.hub_port,
-    )
-
-
-def install_stop_signals(stop: threading.Event) -> None:
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m drivers.tello", description=__doc__)
     add_bus_arguments(p)
@@ -373,8 +350,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--stick-per-mps", type=float, default=100.0, help="rc units per m/s")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s tello_driver %(message)s")
-    stop = threading.Event()
-    install_stop_signals(stop)
+    stop = stop_on_signals()
     try:
         mission = load_scenario(args.mission, args.set)
         addresses = drone_addresses(mission, args.loopback_base)

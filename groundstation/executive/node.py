@@ -32,13 +32,13 @@ from typing import Any
 
 import numpy as np
 
-from drivers.tello.node import add_bus_arguments, bus_config, install_stop_signals
 from groundstation import bus, keys
 from groundstation import messages as m
 from groundstation.algorithms.cbaa import NO_TARGET
 from groundstation.algorithms.dtse import RangeFrame
 from groundstation.errors import GroundStationError
 from groundstation.pipeline import EncirclementPipeline
+from groundstation.process import add_bus_arguments, bus_config, stop_on_signals
 from groundstation.report import error_block
 from groundstation.scenario import Scenario, load_scenario
 
@@ -726,8 +726,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--exit-when-done", action="store_true", help="exit once every drone landed")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s executive %(message)s")
-    stop = threading.Event()
-    install_stop_signals(stop)
+    stop = stop_on_signals()
     try:
         mission = load_scenario(args.mission, args.set)
         with bus.open_session(bus_config(args, mission)) as session:
