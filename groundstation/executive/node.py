@@ -105,6 +105,7 @@ class Executive:
         self.grounded: dict[str, str] = {}  # drone -> why the executive took it out
         self.last_resend: dict[str, float] = {}
         self.preflight_failures: list[str] = []
+        self._preflight_done = False
         self.scan_times: dict[str, collections.deque] = {
             d: collections.deque(maxlen=50) for d in self.drone_ids
         }
@@ -241,6 +242,9 @@ class Executive:
             return True, "assigning and encircling"
         if self.phase != order[a]:
             return False, f"cannot {a} in phase {self.phase}"
+        if a == "takeoff" and (self.preflight_failures or not self._preflight_done):
+            why = "; ".join(self.preflight_failures) or "preflight has not run yet"
+            return False, f"preflight no-go: {why}"[:128]
         self._set_phase(want)
         return True, f"phase {want}"
 
@@ -420,6 +424,7 @@ class Executive:
                 if not (fence[0] <= x <= fence[1] and fence[2] <= y <= fence[3]):
                     failed.append(f"{d} starts outside the geofence")
         self.preflight_failures = failed
+        self._preflight_done = True
         return failed
 
     def _take_out(self, now: float, drone: str, why: str, action: str = "land") -> None:
