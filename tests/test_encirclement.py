@@ -180,3 +180,26 @@ def test_separation_filter_keeps_predicted_paths_apart(seed, model):
         dist = np.linalg.norm(e[:, None] - e[None], axis=2) + np.eye(n) * 9
         assert dist.min() >= d_min - 1e-6
     assert np.all(np.isfinite(out))
+
+
+@given(layouts)
+def test_geofence_keeps_the_predicted_position_inside_and_flags_breaches(seed):
+    from groundstation.algorithms.safety import geofence_filter
+
+    rng = np.random.default_rng(seed)
+    fence, margin, horizon = (-3.0, 3.0, -2.0, 2.0, 0.0, 3.0), 0.3, 1.0
+    n = 12
+    pos = np.column_stack([rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), rng.uniform(0, 3, n)])
+    v = rng.normal(0, 2, (n, 3))
+    out, breach = geofence_filter(pos, v, horizon, fence, margin)
+    lo = np.array([fence[0] + margin, fence[2] + margin, fence[4]])
+    hi = np.array([fence[1] - margin, fence[3] - margin, fence[5] - margin])
+    inside = np.all((pos >= lo) & (pos <= hi), axis=1)
+    end = pos + horizon * out
+    assert np.all((end[inside] >= lo - 1e-9) & (end[inside] <= hi + 1e-9))
+    # Outside the shrunk fence a drone may only move back towards it, never further out.
+    assert np.all(np.abs(out) <= np.abs(v) + 1e-12)
+    outer = np.any(
+        (pos[:, :2] < [fence[0], fence[2]]) | (pos[:, :2] > [fence[1], fence[3]]), axis=1
+    )
+    assert np.array_equal(breach & outer, outer)
