@@ -62,7 +62,7 @@ import zenoh
 from groundstation import bus, keys
 from groundstation import messages as m
 from groundstation.errors import ConfigError, GroundStationError
-from groundstation.process import stop_on_signals
+from groundstation.process import bus_config, stop_on_signals
 from groundstation.scenario import Scenario, load_scenario
 from sim_backend.fake_tello import FakeTelloFleet
 from sim_backend.tello_model import TelloModelParams
@@ -76,7 +76,6 @@ __all__ = [
     "SimBackend",
     "SimWorld",
     "build_parser",
-    "bus_config_from_args",
     "fault_key",
     "main",
     "request_fault",
@@ -607,17 +606,6 @@ def add_bus_arguments(ap: argparse.ArgumentParser) -> None:
     )
 
 
-def bus_config_from_args(args: argparse.Namespace, scenario: Scenario) -> bus.BusConfig:
-    """The BusConfig the CLI asks for (ConfigError on a bad endpoint)."""
-    return bus.process_config(
-        args.bus_mode,
-        args.connect,
-        default_mode=scenario.bus.mode,
-        default_connect=scenario.bus.connect,
-        hub_port=scenario.bus.hub_port,
-    )
-
-
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="python -m sim_backend.backend",
@@ -657,7 +645,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ConfigError("--base-octet", f"127.0.0.{args.base_octet}+{n - 1} leaves 127/8")
         if not 1 <= args.state_port <= 65535:
             raise ConfigError("--state-port", "must be a UDP port 1..65535")
-        cfg = bus_config_from_args(args, scenario)
+        cfg = bus_config(args, scenario)
         mocap_hz = args.mocap_hz or scenario.mission.mocap_rate_hz
     except ConfigError as exc:
         print(f"sim_backend: error: {exc}", file=sys.stderr)

@@ -38,7 +38,7 @@ from drivers.mocap.sources import (
 from groundstation import bus, keys
 from groundstation import messages as m
 from groundstation.errors import ConfigError, GroundStationError
-from groundstation.process import stop_on_signals
+from groundstation.process import bus_config, stop_on_signals
 from groundstation.scenario import Scenario, load_scenario
 
 log = logging.getLogger("drivers.mocap")
@@ -87,16 +87,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--log-level", default="WARNING", help="Python logging level")
     return ap
-
-
-def _bus_config(args: argparse.Namespace, sc: Scenario) -> bus.BusConfig:
-    return bus.process_config(
-        args.bus_mode,
-        args.connect,
-        default_mode=sc.bus.mode,
-        default_connect=sc.bus.connect,
-        hub_port=sc.bus.hub_port,
-    )
 
 
 def make_source(
@@ -214,7 +204,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         except ValueError as exc:
             raise ConfigError("--max-speed/--stale-after", str(exc)) from None
-        cfg = _bus_config(args, sc)
+        cfg = bus_config(args, sc)
     except ConfigError as exc:
         print(f"mocap: error: {exc}", file=sys.stderr)
         return 2
