@@ -16,7 +16,7 @@ from groundstation import bus, keys
 from groundstation import messages as m
 from groundstation.launcher import free_port
 
-DURATION_S = 40
+DURATION_S = 60
 
 
 @pytest.fixture(scope="module")

@@ -86,7 +86,9 @@ class Executive:
         self.obs_r = np.array([o.radius for o in mission.obstacles], float)
         self.pipeline = self._new_pipeline()
         self.inputs = _Inputs()
-        self.lock = threading.Lock()
+        # Re-entrant: a request that fails at once runs its done-callback (which takes the lock)
+        # in the thread that submitted it, which may already hold the lock.
+        self.lock = threading.RLock()
         self.phase: str = "idle"
         self.phase_since = time.monotonic()
         self.encircle_since: float | None = None
