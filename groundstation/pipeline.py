@@ -24,6 +24,7 @@ from groundstation.algorithms.encirclement import (
 from groundstation.algorithms.safety import (
     PathModel,
     SafetyReport,
+    braking_filter,
     geofence_filter,
     separation_filter,
 )
@@ -257,11 +258,9 @@ class EncirclementPipeline:
         d_drone = 2 * self.control.r_safe_m + self.margin_m
         d_obstacle = self.control.r_safe_m + self.margin_m
         if self.path_model == "double_integrator":
-            # Filter the mean velocity over the period, then back to u: displacement dt * v-bar.
-            # Only the next sample x^(k+1) is constrained: eq. 17 leaves an undamped velocity
-            # mode (v+ = 2 v-bar - v), and constraining mid-period points feeds it.
+            # Filter the mean velocity over the period (safe along the path), then back to u.
             v_bar = drone_vel + 0.5 * dt_s * forces.u
-            v_bar, safety = separation_filter(
+            v_bar, safety = braking_filter(
                 drone_pos,
                 drone_vel,
                 v_bar,
@@ -270,8 +269,6 @@ class EncirclementPipeline:
                 obstacle_xy,
                 obstacle_radius,
                 d_obstacle,
-                model="double_integrator",
-                substeps=1,
                 active=self.available,
             )
             u = forces.u.copy()

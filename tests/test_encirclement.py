@@ -13,7 +13,8 @@ from groundstation.algorithms.encirclement import (
     preset_shape,
     velocity_setpoint,
 )
-from groundstation.algorithms.safety import separation_filter
+from groundstation.algorithms.safety import braking_filter, separation_filter
+from sim_backend.world import DroneFleetState, double_integrator_step
 
 PARAMS = EncirclementParams(horizon_s=0.8)
 
@@ -196,6 +197,70 @@ def test_separation_filter_keeps_predicted_paths_apart(seed, model):
         dist = np.linalg.norm(e[:, None] - e[None], axis=2) + np.eye(n) * 9
         assert dist.min() >= d_min - 1e-6
     assert np.all(np.isfinite(out))
+
+
+def _path_clearances(path, obs_xy, obs_r):
+    """Smallest pair separation and obstacle-surface clearance over (S, N, 3) positions."""
+    n = path.shape[1]
+    sep = np.linalg.norm(path[:, :, None, :2] - path[:, None, :, :2], axis=3) + np.eye(n) * 99
+    clear = np.linalg.norm(path[:, :, None, :2] - obs_xy[None, None], axis=3) - obs_r
+    return sep.min(), clear.min()
+
+
+@given(layouts)
+def test_braking_filter_keeps_double_integrator_paths_apart_step_after_step(seed):
+    # Closed loop on eq. 1 with adversarial wishes (random, and straight at a neighbour or a
+    # pillar): with u held over each period, every point of every path (16 a period, the
+    # filter's check points; the batch sim checks 8 of them) stays clear, on every step.
+    rng = np.random.default_rng(seed)
+    n, t, d_drone, d_obs = 6, 0.8, 0.45, 0.25
+    obs_xy = rng.uniform(-1.5, 1.5, (3, 2))
+    obs_r = np.full(3, 0.15)
+    pos = np.zeros((n, 3))
+    k = 0
+    while k < n:
+        cand = rng.uniform(-2.0, 2.0, 2)
+        apart = k == 0 or np.min(np.linalg.norm(pos[:k, :2] - cand, axis=1)) >= d_drone
+        if apart and np.min(np.linalg.norm(obs_xy - cand, axis=1) - obs_r) >= d_obs:
+            pos[k, :2] = cand
+            k += 1
+    fleet = DroneFleetState(position=pos, velocity=np.zeros((n, 3)))
+    for _ in range(40):
+        want = rng.normal(0, 1.5, (n, 3))
+        aim = rng.integers(0, n + 3, n)  # a neighbour's position or a pillar's centre
+        goal = np.where(aim[:, None] < n, fleet.position[np.minimum(aim, n - 1), :2], 0.0)
+        goal = np.where(aim[:, None] >= n, obs_xy[np.maximum(aim - n, 0)], goal)
+        charge = rng.random(n) < 0.5
+        want[charge, :2] = (goal[charge] - fleet.position[charge, :2]) / t
+        want[:, 2] = 0.0
+        v_bar, report = braking_filter(
+            fleet.position, fleet.velocity, want, t, d_drone, obs_xy, obs_r, d_obs
+        )
+        assert report.unresolved_pairs == 0
+        u = 2.0 * (v_bar - fleet.velocity) / t
+        path = double_integrator_step(fleet, u, t, 16)
+        sep, clear = _path_clearances(path, obs_xy, obs_r)
+        assert sep >= d_drone - 1e-6 and clear >= d_obs - 1e-6
+
+
+def test_braking_filter_slides_a_drone_around_a_pillar():
+    # A drone at rest asked to fly through a pillar to a point just off its axis gets there:
+    # the projection turns it aside, the brake only holds it back.
+    t, goal = 0.8, np.array([1.2, 0.1])
+    obs_xy, obs_r = np.array([[0.0, 0.0]]), np.array([0.2])
+    fleet = DroneFleetState(position=np.array([[-1.2, 0.0, 2.0]]), velocity=np.zeros((1, 3)))
+    closest = np.inf
+    for _ in range(30):
+        want = np.zeros((1, 3))
+        want[0, :2] = (goal - fleet.position[0, :2]) / t
+        want[0, :2] *= min(1.0, 1.0 / np.linalg.norm(want[0, :2]))  # 1 m/s at most
+        v_bar, _ = braking_filter(
+            fleet.position, fleet.velocity, want, t, 0.45, obs_xy, obs_r, 0.25
+        )
+        path = double_integrator_step(fleet, 2.0 * (v_bar - fleet.velocity) / t, t, 16)
+        closest = min(closest, _path_clearances(path, obs_xy, obs_r)[1])
+    assert np.linalg.norm(fleet.position[0, :2] - goal) < 0.1
+    assert closest >= 0.25 - 1e-6
 
 
 @given(layouts)

@@ -34,14 +34,16 @@ def test_nine_targets_have_eighteen_drones_all_paired():
     assert r.cbaa_converged and r.uncovered == [] and r.spares == []
 
 
-def test_obstacles_scenario_has_no_collisions_over_20_seeds():
+def test_obstacles_scenario_has_no_collisions_along_the_paths_over_20_seeds():
+    # Judged along the double integrator's paths (8 points a period, u held), not only at the
+    # sample instants: 5,018 events over these seeds before the braking filter, now 0.
     sc = load_scenario("paper-sec5-obstacles")
     r_safe = sc.controller.r_safe_m
     for seed in range(20):
         r = run_scenario(sc, seed=seed)
-        assert r.collisions == 0, seed
-        assert r.min_separation_m >= 2 * r_safe, seed
-        assert r.min_obstacle_clearance_m >= r_safe, seed
+        assert r.along_path.collisions == 0, seed
+        assert r.along_path.min_sep >= 2 * r_safe, seed
+        assert r.along_path.min_clear >= r_safe, seed
 
 
 def test_experiment_meets_the_papers_as_figure_on_every_seed():
@@ -132,14 +134,15 @@ def test_report_says_what_did_the_avoiding():
     av = r["avoidance"]
     assert av["filter_interventions"] > 0 and av["filter_mean_correction_mps"] > 0
     assert av["interaction_steps"] + av["repulsion_steps"] > 0
-    assert r["along_path"]["collisions"] >= r["collisions"]
+    assert r["along_path"]["collisions"] == r["collisions"] == 0
 
 
 def test_lost_targets_are_searched_for_and_found_again():
     # paper-sec5 with the pair-only DTSE: tracks are lost (the cross-baseline error outgrows
-    # r2); their pairs search where the target can be. Measured over seeds 0-9: 0.93 of the
+    # r2); their pairs search where the target can be. Measured over seeds 0-9: 0.97 of the
     # steady-state estimates within r2 of the truth (0.74 when the pairs circled the last
-    # estimate), worst final error 12.6 m (21 m before). Not yet the issue's 0.95 per target.
+    # estimate, 0.93 before the braking filter), worst final error 3.5 m (21 m, then 12.6 m).
+    # Not yet the issue's 0.95 per target on every seed (seed 13's worst target: 0.43).
     sc = load_scenario("paper-sec5")
     within, finals = [], []
     for seed in range(10):
@@ -148,8 +151,8 @@ def test_lost_targets_are_searched_for_and_found_again():
         within.append(np.mean(err < sc.sensing.r2_m))
         finals.append(err[-1].max())
         assert r.track_lost.any(axis=0).sum() <= len(sc.targets)
-    assert np.mean(within) >= 0.88
-    assert max(finals) < 15.0
+    assert np.mean(within) >= 0.93
+    assert max(finals) < 8.0
 
 
 def test_compensating_the_identified_lag_restores_the_nominal_encirclement():

@@ -14,6 +14,10 @@ Both are linear in v-bar, so each pairwise condition n . (x_a(s) - x_b(s)) >= d_
 vector between them now) is a half-plane in v-bar. Violated half-planes are enforced by
 iterated projection, splitting the correction between the two drones (all of it on the drone
 for an obstacle). Drones that are already closer than d_min are only required not to close in.
+
+`separation_filter` is that projection (velocity vehicles use it on their whole path). For the
+double integrator `braking_filter` adds what makes it safe along the path: the projection at the
+next sample only, then a blend towards the brake checked over this period and the braking one.
 """
 
 from __future__ import annotations
@@ -37,11 +41,19 @@ class SafetyReport:
     correction_mps: np.ndarray  # (N,) size of the change to v-bar (m/s), 0 where unchanged
 
 
-def _coefficients(model: PathModel, horizon_s: float, substeps: int) -> tuple[np.ndarray, ...]:
-    s = np.arange(1, substeps + 1) / substeps * horizon_s
-    if model == "double_integrator":
-        return s * s / horizon_s, s - s * s / horizon_s  # multiplies v-bar, multiplies v
-    return s, np.zeros_like(s)
+def _coefficients(
+    model: PathModel, horizon_s: float, substeps: int, braking: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Path x(s) = x + a(s) v-bar + b(s) v at `substeps` points of the period: (a, b)."""
+    t = horizon_s
+    s = np.arange(1, substeps + 1) / substeps * t
+    if model != "double_integrator":
+        return s, np.zeros_like(s)
+    a, b = s * s / t, s - s * s / t
+    if braking:  # then the period that brakes to rest: v-bar' = v+/2 with v+ = 2 v-bar - v
+        a = np.concatenate([a, t + 2 * s - s * s / t])
+        b = np.concatenate([b, -(s - s * s / (2 * t))])
+    return a, b
 
 
 def separation_filter(
@@ -142,6 +154,98 @@ def separation_filter(
             unresolved += int((obstacle_deficit() > 0).sum())
     correction = np.linalg.norm(out[:, :2] - v_bar[:, :2], axis=1)
     return out, SafetyReport(adjusted, unresolved, correction)
+
+
+def braking_filter(
+    pos: np.ndarray,
+    vel: np.ndarray,
+    v_bar: np.ndarray,
+    horizon_s: float,
+    d_drone: float,
+    obstacle_xy: np.ndarray,
+    obstacle_radius: np.ndarray,
+    d_obstacle: float,
+    *,
+    substeps: int = 16,
+    halvings: int = 10,
+    active: np.ndarray | None = None,
+) -> tuple[np.ndarray, SafetyReport]:
+    """Separation filter for the double integrator of eq. 1, safe along the paths.
+
+    First the projection above on the next sample x^(k+1) only (it slides a drone around an
+    obstacle; constraining mid-period points there would feed eq. 17's undamped velocity mode,
+    v+ = 2 v-bar - v, since the path bends by (s - s^2/t) v). Then each drone's v-bar is moved
+    towards its brake v / 2 (the period that ends at rest) by the factor 1 - lambda_i, with the
+    largest lambda_i (halved until it holds) for which this period's path *and the braking
+    period after it* keep every pair `d_drone` apart and every drone `d_obstacle` off every
+    obstacle's surface, at `substeps` points a period, true distances. The brakes of this step
+    were checked one step ago (every drone brakes at once, obstacles stand still), so lambda = 0
+    is safe whenever the last step was: a drone never starts a period it cannot stop from. Pairs
+    already closer than `d_drone` must only not close in. Horizontal plane only; inactive drones
+    (`active` False, or non-finite input) are neither moved nor avoided.
+    """
+    n = pos.shape[0]
+    if n == 0:
+        return v_bar.copy(), SafetyReport(np.zeros(0, dtype=bool), 0, np.zeros(0))
+    act = np.ones(n, dtype=bool) if active is None else active.copy()
+    act &= np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1)
+    act &= np.all(np.isfinite(v_bar), axis=1)
+    out, _ = separation_filter(
+        pos, vel, v_bar, horizon_s, d_drone, obstacle_xy, obstacle_radius, d_obstacle,
+        model="double_integrator", substeps=1, active=act,
+    )  # fmt: skip
+    a, b = _coefficients("double_integrator", horizon_s, substeps, braking=True)  # (2S,)
+    xy, v = pos[:, :2], vel[:, :2]
+    brake = 0.5 * v
+    want = out[:, :2] - brake  # v-bar = brake + lambda * want
+
+    # Every path this filter can choose lies between the brake's (lambda = 0) and the wanted one's
+    # (lambda = 1) point by point, so inside the box around both: only boxes that come within
+    # the required distance can conflict.
+    ends = xy[None] + b[:, None, None] * v[None]
+    ends = np.concatenate(
+        [ends + a[:, None, None] * brake[None], ends + a[:, None, None] * out[None, :, :2]]
+    )
+    lo, hi = ends.min(axis=0), ends.max(axis=0)  # (N, 2)
+    ia, ib = np.triu_indices(n, 1)
+    gap = np.maximum(lo[ia] - hi[ib], lo[ib] - hi[ia]).max(axis=1)
+    keep = act[ia] & act[ib] & (gap < d_drone)
+    ia, ib = ia[keep], ib[keep]
+    need = np.minimum(d_drone, np.linalg.norm(xy[ia] - xy[ib], axis=1))
+    ko, kd = np.nonzero(act[:, None] & np.ones((1, len(obstacle_xy)), dtype=bool))
+    ogap = np.maximum(lo[ko] - obstacle_xy[kd], obstacle_xy[kd] - hi[ko]).max(axis=1)
+    near = ogap < d_obstacle + obstacle_radius[kd]
+    ko, kd = ko[near], kd[near]
+    osurf = np.linalg.norm(xy[ko] - obstacle_xy[kd], axis=1) - obstacle_radius[kd]
+    oneed = np.minimum(d_obstacle, osurf)
+
+    def violated(lam: np.ndarray) -> np.ndarray:
+        # (N,) drones in a violated constraint; paths at every check point: (2S, N, 2).
+        vb = brake + lam[:, None] * want
+        path = xy[None] + a[:, None, None] * vb[None] + b[:, None, None] * v[None]
+        bad = np.zeros(n, dtype=bool)
+        if len(ia):
+            hit = np.linalg.norm(path[:, ia] - path[:, ib], axis=2).min(axis=0) < need - 1e-9
+            bad[ia[hit]] = bad[ib[hit]] = True
+        if len(ko):
+            surf = np.linalg.norm(path[:, ko] - obstacle_xy[kd], axis=2) - obstacle_radius[kd]
+            bad[ko[surf.min(axis=0) < oneed - 1e-9]] = True
+        return bad
+
+    lam = np.where(act, 1.0, 0.0)
+    bad = violated(lam)
+    for _ in range(halvings):
+        if not bad.any():
+            break
+        lam[bad] *= 0.5
+        bad = violated(lam)
+    while (bad & (lam > 0)).any():  # down to the brakes themselves
+        lam[bad] = 0.0
+        bad = violated(lam)
+    out[:, :2] = np.where(act[:, None], brake + lam[:, None] * want, out[:, :2])
+    correction = np.where(act, np.linalg.norm(out[:, :2] - v_bar[:, :2], axis=1), 0.0)
+    adjusted = correction > 1e-12
+    return out, SafetyReport(adjusted, int(bad.sum()), np.where(adjusted, correction, 0.0))
 
 
 def geofence_filter(
