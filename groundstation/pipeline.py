@@ -61,6 +61,7 @@ class EncirclementPipeline:
         geofence: tuple[float, float, float, float, float, float] | None = None,
         fence_margin_m: float = 0.3,
         vehicle_response: tuple[float, float, float] | None = None,
+        vehicle_lag_s: float = 0.0,
     ) -> None:
         self.n_drones = n_drones
         self.n_targets = n_targets
@@ -87,6 +88,9 @@ class EncirclementPipeline:
         # the orbit forward. None: the setpoint is sent as the law gives it.
         self.vehicle_response = vehicle_response
         self._last_desired = np.zeros((n_drones, 3))  # before the lead, for its rate limit
+        # Velocity vehicles: the lag the separation filter predicts their paths with (the
+        # [vehicle] lag_s, compensated or not): a lagging drone keeps its velocity a while.
+        self.vehicle_lag_s = vehicle_lag_s
 
     # --- assignment -------------------------------------------------------------------------
     def assign(
@@ -292,6 +296,7 @@ class EncirclementPipeline:
                 model="velocity",
                 substeps=1,
                 active=self.available,
+                lag_s=self.vehicle_lag_s,
             )
             v_sp = limit_horizontal(v_sp, self.limits.max_speed_mps)
             u = forces.u

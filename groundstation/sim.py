@@ -105,6 +105,7 @@ def build_pipeline(sc: Scenario) -> EncirclementPipeline:
         sensing_radius_m=sc.sensing.r2_m,
         path_model="double_integrator" if sc.vehicle.model == "double_integrator" else "velocity",
         vehicle_response=sc.vehicle_response(),
+        vehicle_lag_s=sc.vehicle.lag_s if sc.vehicle.model == "tello" else 0.0,
     )
 
 

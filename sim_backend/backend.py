@@ -601,7 +601,8 @@ class SimBackend:
     def run(self, stop: threading.Event) -> None:
         """Real-time loop on absolute deadlines until `stop` is set."""
         world = self.world
-        t0 = time.monotonic()
+        t0 = time.monotonic()  # simulated time t is the instant t0 + t
+        world.fleet.set_model_epoch(t0 - world.t)
         wall_offset = time.time() - time.monotonic()  # wall = monotonic + offset
         k_phys, k_mocap, k_truth = 1, 0, 0
         frame = 0

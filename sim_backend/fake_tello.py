@@ -98,6 +98,11 @@ class FakeTello:
         self._state_sock.setblocking(False)
         self._state_target: Address = state_target
         self._video_port = VIDEO_PORT
+        # The clock instant of the model's time 0 when a real-time loop steps it (see
+        # FakeTelloFleet.set_model_epoch); an rc then takes effect from its true arrival time
+        # instead of the last step's. None: from the instant of the last step.
+        self.model_epoch: float | None = None
+        self._stepped_at = clock()
         self._streaming = False
         self._sdk_mode = False
         self._next_state_at = math.inf
@@ -275,7 +280,7 @@ class FakeTello:
         """Advance the model by dt (model seconds); sends the delayed takeoff/land replies."""
         with self._cond:
             events = self.model.step(dt)
-            now = self._clock()
+            now = self._stepped_at = self._clock()
             for ev in events:
                 if ev == "takeoff_done":
                     for addr in self._pending_takeoff:
@@ -431,7 +436,9 @@ class FakeTello:
             self.rc_ignored += 1
             return
         self.model.note_command()
-        self.model.rc(*vals)
+        now = self._clock()
+        ref = self._stepped_at if self.model_epoch is None else self.model_epoch + self.model.t_s
+        self.model.rc(*vals, arrived_after_s=max(0.0, now - ref))
         self._record("rc", text)
 
     def _dispatch(self, verb: str, tokens: list[str], text: str, addr: Address) -> str | None:
@@ -648,6 +655,11 @@ class FakeTelloFleet:
         self.close()
 
     # ---- physics ---------------------------------------------------------------------------------
+    def set_model_epoch(self, epoch: float) -> None:
+        """The clock instant (this fleet's clock) at which every model's time was 0."""
+        for d in self._drones:
+            d.model_epoch = epoch
+
     def step(self, dt: float) -> dict[str, list[str]]:
         """Step every model by dt model seconds. Returns the events per drone ip."""
         return {d.ip: d.step(dt) for d in self._drones}

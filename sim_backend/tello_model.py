@@ -283,14 +283,24 @@ class TelloModel:
         self._a[:] = 0.0
         self._zero_rc()
 
-    def rc(self, a: int, b: int, c: int, d: int) -> None:
-        """Stick command (ints in -100..100). Ignored unless flying (after takeoff)."""
+    def rc(self, a: int, b: int, c: int, d: int, arrived_after_s: float = 0.0) -> None:
+        """Stick command (ints in -100..100). Ignored unless flying (after takeoff).
+
+        arrived_after_s: how long after the model's current time t_s the command arrived (a
+        real-time caller steps the model at instants, commands come in between); it takes
+        effect dead_time_s after that, to the model's own resolution (steps are split there).
+        """
         vals = (a, b, c, d)
         if not all(isinstance(x, int) and -100 <= x <= 100 for x in vals):
             raise ValueError(f"rc values must be ints in -100..100, got {vals}")
+        if not (math.isfinite(arrived_after_s) and arrived_after_s >= 0.0):
+            raise ValueError(f"arrived_after_s must be finite and >= 0, got {arrived_after_s}")
         if self._phase is Phase.FLYING:
             self._rc = vals
-            self._rc_queue.append((self._t + self.params.dead_time_s, vals))
+            due = self._t + arrived_after_s + self.params.dead_time_s
+            if self._rc_queue:  # in arrival order, whatever the jitter of the offsets
+                due = max(due, self._rc_queue[-1][0])
+            self._rc_queue.append((due, vals))
 
     def stop(self) -> None:
         """Hover: zero sticks."""
@@ -313,8 +323,6 @@ class TelloModel:
 
     def _rc_velocity(self) -> tuple[np.ndarray, float]:
         pr = self.params
-        while self._rc_queue and self._rc_queue[0][0] <= self._t + 1e-12:
-            self._rc_applied = self._rc_queue.popleft()[1]
         a, b, c, d = self._rc_applied
         k = pr.gain / pr.stick_per_mps
         vr = float(np.clip(a * k, -pr.max_speed_mps, pr.max_speed_mps))
@@ -360,10 +368,19 @@ class TelloModel:
                 self._since_cmd = 0.0  # the timer runs from the end of the command
                 events.append("takeoff_done")
         elif self._phase is Phase.FLYING:
-            v_cmd, rate = self._rc_velocity()
-            self._lag(v_cmd, dt)
-            if rate != 0.0:
-                self._yaw = _wrap_deg(self._yaw + rate * dt)
+            # Each queued command takes over at its due time: the step is split there.
+            t, end = self._t - dt, self._t
+            while True:
+                while self._rc_queue and self._rc_queue[0][0] <= t + 1e-12:
+                    self._rc_applied = self._rc_queue.popleft()[1]
+                until = min(self._rc_queue[0][0], end) if self._rc_queue else end
+                v_cmd, rate = self._rc_velocity()
+                self._lag(v_cmd, until - t)
+                if rate != 0.0:
+                    self._yaw = _wrap_deg(self._yaw + rate * (until - t))
+                t = until
+                if t >= end - 1e-12:
+                    break
             if self._since_cmd >= pr.auto_land_timeout_s:
                 self._phase = Phase.LANDING
                 self.landings += 1

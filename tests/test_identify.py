@@ -52,6 +52,24 @@ def test_fit_recovers_the_fake_tellos_truth_within_15_percent(lag, dead, gain):
     assert np.max(np.abs(pos[-1])) < 0.1  # the excitation brings the drone back
 
 
+def test_an_rc_takes_effect_dead_time_after_it_arrived_whatever_the_step_size():
+    # A command arriving 3 ms after the model's current time, 80 ms dead time, lag 0.3 s: the
+    # model splits its steps at the due instant, so stepping by 1 ms, 10 ms or 0.2 s at once
+    # ends in the same state, the exact first-order response from t = 0.083 s.
+    ends = []
+    for h in (0.001, 0.01, 0.2):
+        model = TelloModel(TelloModelParams(tau_s=0.3, dead_time_s=0.08), position=(0, 0, 1))
+        model._phase = Phase.FLYING
+        model.rc(50, 0, 0, 0, arrived_after_s=0.003)
+        for _ in range(round(0.2 / h)):
+            model.step(h)
+        ends.append(np.concatenate([model.position, model.velocity]))
+    v_cmd = 50 / TelloModelParams().stick_per_mps
+    s = 0.2 - 0.083
+    assert ends[0][3] == pytest.approx(v_cmd * (1 - np.exp(-s / 0.3)), rel=1e-9)
+    assert np.allclose(ends[0], ends[1], atol=1e-12) and np.allclose(ends[0], ends[2], atol=1e-12)
+
+
 def test_excitation_respects_the_acceleration_limit_and_amplitude():
     u = excitation(0.4, 1.0, 2.0, 0.05)
     assert np.max(np.abs(np.diff(u, axis=0))) <= 2.0 * 0.05 + 1e-12

@@ -155,6 +155,18 @@ def test_lost_targets_are_searched_for_and_found_again():
     assert max(finals) < 8.0
 
 
+def test_the_identified_lag_keeps_slow_vehicles_apart_along_their_paths():
+    # Vehicles with lag 0.7 s: the separation filter predicts their paths with the mission's
+    # lag_s. Told 0.25 s (not identified), seeds 3 and 13 of 0-19 collide along the paths (4 and
+    # 2 events); told the identified 0.7 s, none does, compensated or not.
+    slow = "simulation.vehicle_lag_s=0.7"
+    wrong = load_scenario("paper-experiment", [slow])
+    fitted = load_scenario("paper-experiment", [slow, "vehicle.lag_s=0.7"])
+    assert run_scenario(wrong, seed=3).along_path.collisions > 0
+    for seed in range(20):
+        assert run_scenario(fitted, seed=seed).along_path.collisions == 0, seed
+
+
 def test_compensating_the_identified_lag_restores_the_nominal_encirclement():
     # Vehicles slower than the mission assumes (lag 0.4 s, the mission says 0.25 s): measured
     # over 20 seeds, AS error p95 median 0.129 m uncompensated, 0.049 m compensating the

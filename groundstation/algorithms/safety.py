@@ -42,13 +42,14 @@ class SafetyReport:
 
 
 def _coefficients(
-    model: PathModel, horizon_s: float, substeps: int, braking: bool = False
+    model: PathModel, horizon_s: float, substeps: int, braking: bool = False, lag_s: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
     """Path x(s) = x + a(s) v-bar + b(s) v at `substeps` points of the period: (a, b)."""
     t = horizon_s
     s = np.arange(1, substeps + 1) / substeps * t
-    if model != "double_integrator":
-        return s, np.zeros_like(s)
+    if model != "double_integrator":  # first-order lag towards the setpoint (lag 0: ideal)
+        settle = lag_s * -np.expm1(-s / lag_s) if lag_s > 0 else np.zeros_like(s)
+        return s - settle, settle
     a, b = s * s / t, s - s * s / t
     if braking:  # then the period that brakes to rest: v-bar' = v+/2 with v+ = 2 v-bar - v
         a = np.concatenate([a, t + 2 * s - s * s / t])
@@ -70,6 +71,7 @@ def separation_filter(
     substeps: int = 4,
     iterations: int = 30,
     active: np.ndarray | None = None,
+    lag_s: float = 0.0,
 ) -> tuple[np.ndarray, SafetyReport]:
     """Return a filtered (N, 3) v-bar and what was changed. Horizontal plane only.
 
@@ -82,7 +84,7 @@ def separation_filter(
         return out, SafetyReport(np.zeros(0, dtype=bool), 0, np.zeros(0))
     act = np.ones(n, dtype=bool) if active is None else active.copy()
     act &= np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1)
-    a, b = _coefficients(model, horizon_s, substeps)  # (S,)
+    a, b = _coefficients(model, horizon_s, substeps, lag_s=lag_s)  # (S,)
     xy, v = pos[:, :2], vel[:, :2]
     vb = out[:, :2]  # view: edits land in `out`
 

@@ -102,6 +102,7 @@ class ExecutiveCore:
             geofence=mission.geofence(),
             fence_margin_m=mission.safety.fence_margin_m,
             vehicle_response=mission.vehicle_response(),
+            vehicle_lag_s=mission.vehicle.lag_s,
         )
         self.inputs = _Inputs()
         self.record = RunRecord(self.m, mission.controller.r_safe_m, obs_xy, obs_r)
