@@ -19,7 +19,13 @@ role                  may send, besides subscribing and watching liveliness (eve
 ``viewer``            token ``alive/ui`` only
 ``tester``            ``sim/fault`` queries (dry runs only: fault injection for tests)
 ``recorder``          token ``alive/recorder`` (it only listens)
+``replay``            the recorded *state* only (:data:`REPLAYED_STATE`: telemetry, video, poses,
+                      ``exec/state``, ``exec/tick``, ``sim/truth``), ``replay/status``; token
+                      ``alive/replay``. Never setpoints, commands or the executive's inputs
 ====================  ===========================================================================
+
+The UI (``operator`` and ``viewer``) may also put ``replay/control``: a replay's timeline, which
+reaches nothing that flies.
 
 Whoever may send a command (query) may also put its audit copy on ``audit/<command key>`` (the
 requester records every command and its outcome there, since a recorder sees puts, not queries).
@@ -38,9 +44,30 @@ from typing import Any, Final
 
 from groundstation.errors import ConfigError
 
-__all__ = ["DEPLOY_USERS", "ROLES", "access_control", "main"]
+__all__ = ["DEPLOY_USERS", "REPLAYED_STATE", "ROLES", "access_control", "main"]
 
-ROLES: Final = ("executive", "driver", "mocap", "sim", "operator", "viewer", "tester", "recorder")
+ROLES: Final = (
+    "executive",
+    "driver",
+    "mocap",
+    "sim",
+    "operator",
+    "viewer",
+    "tester",
+    "recorder",
+    "replay",
+)
+
+REPLAYED_STATE: Final = (
+    "drone/*/telemetry",
+    "drone/*/video",
+    "mocap/*/pose",
+    "exec/state",
+    "exec/tick",
+    "sim/truth",
+)
+"""Keys (under ``gs/<fleet>/``) a replay republishes: what the UI shows, nothing a driver or the
+executive acts on (no setpoints, commands, sensing frames, range scans or sim mocap frames)."""
 
 DEPLOY_USERS: Final[Mapping[str, tuple[str, ...]]] = {
     "executive": ("executive",),
@@ -50,6 +77,7 @@ DEPLOY_USERS: Final[Mapping[str, tuple[str, ...]]] = {
     "operator": ("operator",),
     "viewer": ("viewer",),
     "recorder": ("recorder",),
+    "replay": ("replay",),
 }
 """User names of the shipped multi-machine set-up (``deploy/router-credentials.example``)."""
 
@@ -72,6 +100,7 @@ def _grants(fleet: str) -> dict[str, list[tuple[tuple[str, ...], list[str]]]]:
     """role -> [(messages, key expressions)] the role may send."""
     f = f"gs/{fleet}"
     ui_token = (("liveliness_token",), [f"{f}/alive/ui"])
+    timeline = (("put",), [f"{f}/replay/control"])
     return {
         "executive": [
             (("put",), [f"{f}/drone/*/setpoint", f"{f}/exec/state", f"{f}/exec/tick"]),
@@ -101,10 +130,15 @@ def _grants(fleet: str) -> dict[str, list[tuple[tuple[str, ...], list[str]]]]:
             (("query",), [f"{f}/operator/command"]),
             (("put",), [f"{f}/audit/operator/command"]),
             ui_token,
+            timeline,
         ],
-        "viewer": [ui_token],
+        "viewer": [ui_token, timeline],
         "tester": [(("query",), [f"{f}/sim/fault"]), (("put",), [f"{f}/audit/sim/fault"])],
         "recorder": [(("liveliness_token",), [f"{f}/alive/recorder"])],
+        "replay": [
+            (("put",), [*(f"{f}/{k}" for k in REPLAYED_STATE), f"{f}/replay/status"]),
+            (("liveliness_token",), [f"{f}/alive/replay"]),
+        ],
     }
 
 

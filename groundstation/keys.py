@@ -18,6 +18,8 @@ key                                        payload            pattern
 ``gs/<fleet>/exec/tick``                   ExecutiveTick      pub/sub, executive → recorder
 ``gs/<fleet>/operator/command``            OperatorCommand    **query**; reply OperatorAck
 ``gs/<fleet>/audit/<command key rest>``    CommandAudit       pub/sub, requester → recorders
+``gs/<fleet>/replay/control``              ReplayControl      pub/sub, UI timeline → replay
+``gs/<fleet>/replay/status``               ReplayStatus       pub/sub, replay → UI timeline
 ``gs/<fleet>/alive/<process>``             (none)             liveliness token per process
 ``gs/<fleet>/alive/drone/<id>``            (none)             liveliness token per linked drone
 =========================================  =================  ==================================
@@ -60,6 +62,8 @@ __all__ = [
     "operator_command",
     "pose",
     "range_scan",
+    "replay_control",
+    "replay_status",
     "sensing",
     "setpoint",
     "sim_fault",
@@ -156,6 +160,16 @@ def sim_fault(fleet: str) -> str:
 def operator_command(fleet: str) -> str:
     """``gs/<fleet>/operator/command``: queryable; OperatorCommand in, OperatorAck back."""
     return f"{_root(fleet)}/operator/command"
+
+
+def replay_control(fleet: str) -> str:
+    """``gs/<fleet>/replay/control`` (ReplayControl): the UI's timeline to a replay."""
+    return f"{_root(fleet)}/replay/control"
+
+
+def replay_status(fleet: str) -> str:
+    """``gs/<fleet>/replay/status`` (ReplayStatus): where a replay is."""
+    return f"{_root(fleet)}/replay/status"
 
 
 def audit(command_key: str) -> str | None:

@@ -77,6 +77,8 @@ __all__ = [
     "Pose",
     "Quaternion",
     "RangeScan",
+    "ReplayControl",
+    "ReplayStatus",
     "SensedDrone",
     "SensedPose",
     "SensingFrame",
@@ -724,6 +726,42 @@ class CommandAudit(Message, frozen=True, kw_only=True, tag="command_audit"):
     """Request sent → outcome, ms (``reply`` and ``failed``)."""
 
 
+REPLAY_ACTIONS: Final = ("play", "pause", "seek", "speed")
+ReplayAction = Literal["play", "pause", "seek", "speed"]
+MAX_REPLAY_SPEED: Final = 64.0
+"""Fastest replay, x real time."""
+
+
+class ReplayControl(Message, frozen=True, kw_only=True, tag="replay_control"):
+    """The UI's timeline to a replay (``groundstation replay``): play, pause, seek to
+    ``position_s`` or set ``speed``. Never reaches anything that flies."""
+
+    action: ReplayAction
+    position_s: Annotated[float, msgspec.Meta(ge=0.0, le=1e7)] | None = None
+    """seek: the recording time to go to, s from the recording's first message."""
+    speed: Annotated[float, msgspec.Meta(gt=0.0, le=MAX_REPLAY_SPEED)] | None = None
+    """speed: the new playback speed, x real time."""
+
+
+class ReplayStatus(Message, frozen=True, kw_only=True, tag="replay_status"):
+    """Where a replay is (several times a second, and after every ReplayControl)."""
+
+    file: Text
+    """The recording's file name."""
+    position_s: NonNeg
+    """Recording time now shown, s from the recording's first message."""
+    duration_s: NonNeg
+    """The recording's length, s."""
+    speed: Annotated[float, msgspec.Meta(gt=0.0, le=MAX_REPLAY_SPEED)]
+    playing: bool
+    ended: bool = False
+    """The recording's end was reached (playback paused there)."""
+    start_wall_s: NonNeg = 0.0
+    """Wall time of the recording's first message, s since the Unix epoch."""
+    late_ms: NonNeg = 0.0
+    """Latest a message went out after its due time since the previous status, ms."""
+
+
 INPUT_KINDS: Final = ("frame", "scan", "telemetry", "pose", "ack", "operator")
 InputKind = Literal["frame", "scan", "telemetry", "pose", "ack", "operator"]
 MAX_TICK_INPUTS: Final = 4096
@@ -787,6 +825,8 @@ ANY_MESSAGE_TYPES: Final = (
     OperatorCommand,
     OperatorAck,
     VideoFrame,
+    ReplayControl,
+    ReplayStatus,
 )
 """Every concrete message type."""
 
@@ -806,6 +846,8 @@ AnyMessage = (
     | OperatorCommand
     | OperatorAck
     | VideoFrame
+    | ReplayControl
+    | ReplayStatus
 )
 
 M = TypeVar("M", bound=Message)

@@ -33,12 +33,19 @@ PUT_KEYS = {
     "sim_truth": keys.sim_truth(FLEET),
     "operator_command": keys.operator_command(FLEET),
     "command": keys.command(FLEET, "tello1"),
+    "sensing": keys.sensing(FLEET),
+    "replay_control": keys.replay_control(FLEET),
+    "replay_status": keys.replay_status(FLEET),
 }
 MAY_PUT = {
     "executive": {"setpoint", "exec_state"},
     "driver": {"telemetry"},
-    "mocap": {"pose", "range"},
+    "mocap": {"pose", "range", "sensing"},
     "sim": {"sim_mocap", "sim_truth"},
+    # A replay: only the state the UI shows (never setpoints, commands or the executive's inputs).
+    "replay": {"exec_state", "telemetry", "pose", "sim_truth", "replay_status"},
+    "operator": {"replay_control"},
+    "viewer": {"replay_control"},
 }
 QUERIES = {  # key -> (serving role, the only role whose query is answered)
     keys.command(FLEET, "tello1"): ("driver", "executive"),
@@ -89,7 +96,7 @@ def test_each_role_puts_only_its_own_topics(hub):
             else:
                 got.add((who, names[str(sample.key_expr)]))
 
-    watcher = sessions["viewer"].declare_subscriber(keys.everything(FLEET), on_sample)
+    watcher = sessions["recorder"].declare_subscriber(keys.everything(FLEET), on_sample)
     probe = sessions["executive"].declare_publisher(keys.exec_state(FLEET))
     matched = threading.Event()
     listener = probe.declare_matching_listener(lambda st: matched.set() if st.matching else None)
@@ -104,8 +111,9 @@ def test_each_role_puts_only_its_own_topics(hub):
     assert last.wait(WAIT)
     watcher.undeclare()
     expected = {(role, name) for role, allowed in MAY_PUT.items() for name in allowed}
-    # The watching viewer session hears its own puts locally (no hub involved): leave them out.
-    assert {g for g in got if g[0] != "viewer"} == expected
+    # The watching recorder session (which may put nothing) hears its own puts locally (no hub
+    # involved): leave them out.
+    assert {g for g in got if g[0] != "recorder"} == expected
 
 
 def test_each_command_is_answered_only_for_its_one_sender(hub):

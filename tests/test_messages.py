@@ -151,6 +151,8 @@ def samples() -> list[m.Message]:
         m.VideoFrame(
             drone="d1", jpeg=b"\xff\xd8\xff\xd9", width=320, height=240, arrived=STAMP, frame=3
         ),
+        m.ReplayControl(action="seek", position_s=12.5),
+        m.ReplayStatus(file="run.mcap", position_s=12.5, duration_s=30.0, speed=4.0, playing=True),
     ]
 
 
