@@ -123,6 +123,21 @@ class Child:
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
+    def wait_ready(self, interrupted: threading.Event, hint: str = "") -> bool:
+        """Wait for its ready line; False (its log's tail printed) if it exits or times out."""
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while time.monotonic() < deadline and not interrupted.is_set():
+            if self.ready.wait(0.1):
+                return True
+            if not self.alive():
+                break
+        tail = self.log_path.read_text()[-2000:] if self.log_path.exists() else ""
+        _say(
+            f"groundstation: error: {self.name} did not start{hint}; its log ends:\n{tail}",
+            err=True,
+        )
+        return False
+
     def stop(self) -> None:
         if not self.alive():
             return
@@ -177,6 +192,44 @@ def tool_roles(opts: LiveOptions) -> tuple[str, ...]:
     """Identities written to ``--credentials-dir`` for processes the launcher does not start."""
     roles = ("viewer", "recorder", "tester") if opts.dry_run else ("viewer", "recorder")
     return (*roles, "sim") if opts.external_sim else roles
+
+
+def open_hub(
+    stack: contextlib.ExitStack, port: int, identities: dict[str, Identity], fleet: str
+) -> object:
+    """The launcher's hub: a Zenoh router on 127.0.0.1:`port` that authenticates `identities`
+    (role -> identity) and applies their ACL for `fleet`; closed when `stack` unwinds."""
+    creds = {i.user: i.password for i in identities.values()}
+    users = {role: [i.user] for role, i in identities.items()}
+    path = stack.enter_context(private_credentials_file(creds))
+    return stack.enter_context(
+        open_router(
+            [f"tcp/127.0.0.1:{port}"],
+            credentials_file=path,
+            acl=access_control(users, fleet),
+        )
+    )
+
+
+def write_tool_credentials(
+    stack: contextlib.ExitStack,
+    directory: Path,
+    identities: dict[str, Identity],
+    roles: tuple[str, ...],
+) -> None:
+    """Write `roles`' identities as ``DIR/<role>.env`` (0600) for tools the launcher does not
+    start; removed when `stack` unwinds."""
+
+    def remove() -> None:
+        for role in roles:
+            with contextlib.suppress(OSError):
+                (directory / f"{role}.env").unlink()
+
+    stack.callback(remove)
+    directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+    for role in roles:
+        write_env_file(directory / f"{role}.env", identities[role])
+    _say(f"bus credentials for other tools in {directory}: " + ", ".join(f"{r}.env" for r in roles))
 
 
 class LiveSystem:
@@ -300,32 +353,10 @@ class LiveSystem:
     def _open_hub(self, stack: contextlib.ExitStack):
         """The hub: a router on 127.0.0.1 with this run's identities and their ACL."""
         o = self.opts
-        creds = {i.user: i.password for i in self.identities.values()}
-        users = {role: [i.user] for role, i in self.identities.items()}
-        path = stack.enter_context(private_credentials_file(creds))
-        session = stack.enter_context(
-            open_router(
-                [f"tcp/127.0.0.1:{o.hub_port}"],
-                credentials_file=path,
-                acl=access_control(users, self.fleet),
-            )
-        )
+        session = open_hub(stack, o.hub_port, self.identities, self.fleet)
         if o.credentials_dir is not None:
-            stack.callback(self._remove_tool_credentials)
-            o.credentials_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
-            for role in tool_roles(o):
-                write_env_file(o.credentials_dir / f"{role}.env", self.identities[role])
-            _say(
-                f"bus credentials for other tools in {o.credentials_dir}: "
-                + ", ".join(f"{r}.env" for r in tool_roles(o))
-            )
+            write_tool_credentials(stack, o.credentials_dir, self.identities, tool_roles(o))
         return session
-
-    def _remove_tool_credentials(self) -> None:
-        assert self.opts.credentials_dir is not None
-        for role in tool_roles(self.opts):
-            with contextlib.suppress(OSError):
-                (self.opts.credentials_dir / f"{role}.env").unlink()
 
     def _wait_external_sim(self, interrupted: threading.Event) -> bool:
         joined = threading.Event()
@@ -381,19 +412,8 @@ class LiveSystem:
                     os.rmdir(Path(self.heartbeat_path).parent)
 
     def _wait_ready(self, child: Child, interrupted: threading.Event) -> bool:
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        while time.monotonic() < deadline and not interrupted.is_set():
-            if child.ready.wait(0.1):
-                return True
-            if not child.alive():
-                break
-        tail = child.log_path.read_text()[-2000:] if child.log_path.exists() else ""
         hint = " (--no-record flies without a recording)" if child.name == "recorder" else ""
-        _say(
-            f"groundstation: error: {child.name} did not start{hint}; its log ends:\n{tail}",
-            err=True,
-        )
-        return False
+        return child.wait_ready(interrupted, hint)
 
     def _supervise(self, interrupted: threading.Event) -> int:
         o = self.opts
