@@ -80,6 +80,7 @@ __all__ = [
     "Subscription",
     "alive_now",
     "declare_alive",
+    "declare_raw_publisher",
     "open_session",
     "serve",
     "subscribe",
@@ -691,6 +692,11 @@ def subscribe_raw(
 ) -> RawSubscription:
     """Subscribe to `key` (may be a wildcard); ``callback(key_str, payload)`` for every put."""
     return RawSubscription(session, key, callback)
+
+
+def declare_raw_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher of payloads exactly as given, not stamped (a replay's recorded samples)."""
+    return session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
 
 
 # ---------------------------------------------------------------------------------------------

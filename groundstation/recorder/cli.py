@@ -1,4 +1,4 @@
-"""`groundstation record`, `log info`, `plot` and `rerun`."""
+"""`groundstation record`, `log info`, `plot`, `rerun` and `replay`."""
 
 from __future__ import annotations
 
@@ -29,6 +29,12 @@ def cmd_rerun(args: argparse.Namespace) -> int:
     return cmd_rerun(args.file, list(args.set or []), args.json, args.plot)
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from groundstation.recorder.replay import cmd_replay
+
+    return cmd_replay(args)
+
+
 def add_commands(sub: argparse._SubParsersAction) -> None:
     from groundstation.recorder.node import add_record_arguments
 
@@ -49,6 +55,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", metavar="OUT", help="write the re-run's report here")
     p.add_argument("--plot", metavar="OUT.png", help="recorded vs re-run setpoints over time")
     p.set_defaults(func=cmd_rerun)
+
+    from groundstation.recorder.replay import add_replay_arguments
+
+    p = sub.add_parser("replay", help="a recorded flight on a bus of its own, in the web UI")
+    add_replay_arguments(p)
+    p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("plot", help="the figures of `sim --plot`, from a recorded flight")
     p.add_argument("file", help="an MCAP recording (a truncated one is read as far as it goes)")

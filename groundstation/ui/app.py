@@ -11,6 +11,9 @@ Threads
   commands to :class:`~groundstation.ui.controls.CommandDispatcher`, whose own worker threads do
   the (blocking, time-limited) Zenoh queries.
 
+On a replay's bus (``groundstation replay``) a Replay folder appears with the recording's
+timeline (:mod:`groundstation.ui.timeline`); its controls are puts on ``replay/control``.
+
 Security (DESIGN.md, "Web UI"): binds 127.0.0.1 unless told otherwise and says so loudly when
 it is not loopback; viser's share tunnel is disabled (:func:`disable_share_tunnel`); control
 actions exist only without ``--viewer-only``, per tab, behind operator mode and a confirm step.
@@ -47,6 +50,7 @@ from groundstation.ui.model import (
     target_color,
 )
 from groundstation.ui.scene import SceneView
+from groundstation.ui.timeline import ReplayTimeline
 from groundstation.ui.video import VideoPanel
 
 log = logging.getLogger(__name__)
@@ -196,6 +200,8 @@ class UiApp:
         self.tick_ms_max = 0.0
         self.url = ""
         self.video: VideoPanel | None = None
+        self.timeline: ReplayTimeline | None = None
+        self._replay_pub: bus.Publisher | None = None
 
     # -- start -------------------------------------------------------------------------------
 
@@ -214,7 +220,11 @@ class UiApp:
             sub(s, keys.all_poses(fleet), m.Pose, st.on_pose, st.stats),
             sub(s, keys.sim_truth(fleet), m.SimTruth, st.on_truth, st.stats),
             sub(s, keys.all_video(fleet), m.VideoFrame, self._on_video, st.stats),
+            sub(s, keys.replay_status(fleet), m.ReplayStatus, self._on_replay, st.stats),
         ]
+        self._replay_pub = bus.Publisher(
+            s, keys.replay_control(fleet), m.ReplayControl, src=PROCESS_NAME
+        )
         self._watch = bus.watch_alive(s, keys.alive(fleet, "executive"), st.on_alive)
         self._token = bus.declare_alive(s, keys.alive(fleet, PROCESS_NAME))
 
@@ -259,6 +269,8 @@ class UiApp:
     def _build_gui(self, server: viser.ViserServer) -> None:
         gui = server.gui
         gui.add_html(panels.STYLE, order=0)
+        assert self._replay_pub is not None
+        self.timeline = ReplayTimeline(gui, self._replay_pub.put)  # shown on a replay's bus only
         with gui.add_folder("Mission", order=10):
             self._html["mission"] = gui.add_html("…")
             self._html["assignment"] = gui.add_html("…")
@@ -394,6 +406,11 @@ class UiApp:
             if panels_due:
                 last_panel = now
                 self._update_panels(snap)
+                if self.timeline is not None:
+                    try:
+                        self.timeline.update()
+                    except Exception:
+                        log.exception("replay timeline update failed")
             self.ticks += 1
             rate_n += 1
             self.tick_ms_max = max(self.tick_ms_max, (time.perf_counter() - t_start) * 1e3)
@@ -412,6 +429,10 @@ class UiApp:
             return
         for key, handle in self._plots.items():
             handle.data = self.history.arrays(key)
+
+    def _on_replay(self, msg: m.ReplayStatus) -> None:
+        if self.timeline is not None:
+            self.timeline.on_status(msg)
 
     def _on_video(self, msg: m.VideoFrame) -> None:
         if self.video is not None:
@@ -443,6 +464,8 @@ class UiApp:
         for s in self._subs:
             with contextlib.suppress(Exception):
                 s.close()
+        if self._replay_pub is not None:
+            self._replay_pub.close()
         if self._watch is not None:
             self._watch.close()
         if self._token is not None:
