@@ -186,11 +186,12 @@ def test_replay_in_the_browser_plays_pauses_seeks_and_speeds_up(recorded):
             _wait_timeline(page, "d.playing === '1'")
 
             # Playing: the drone orbits and the time runs at 1x.
-            a, pa = _timeline(page), ub.node_position(page, "/drones/tello1")
-            time.sleep(2.0)
-            b, pb = _timeline(page), ub.node_position(page, "/drones/tello1")
+            a, t_a, pa = _timeline(page), time.monotonic(), ub.node_position(page, "/drones/tello1")
+            time.sleep(2.5)
+            b, t_b, pb = _timeline(page), time.monotonic(), ub.node_position(page, "/drones/tello1")
             assert math.dist(pa, pb) > 0.2, (pa, pb)
-            assert 1.0 < b["position"] - a["position"] < 3.0, (a, b)
+            # The time shown is up to 0.5 s old (status 4 Hz, panels 4 Hz): a loose rate.
+            assert 0.6 < (b["position"] - a["position"]) / (t_b - t_a) < 1.6, (a, b, t_b - t_a)
 
             # Pause: the picture freezes (and stays fresh: re-sent, no "SILENT" drone).
             page.get_by_role("button", name="Pause").click()
@@ -227,7 +228,7 @@ def test_replay_in_the_browser_plays_pauses_seeks_and_speeds_up(recorded):
             page.get_by_role("button", name="Play").click()
             _wait_timeline(page, "d.playing === '1'")
             g, t_g = _timeline(page), time.monotonic()
-            time.sleep(1.5)
+            time.sleep(2.0)
             h, t_h = _timeline(page), time.monotonic()
             rate = (h["position"] - g["position"]) / (t_h - t_g)
             assert 2.5 < rate < 5.5, (g, h, rate)
