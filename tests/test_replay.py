@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import msgspec
 import pytest
 from mcap.writer import Writer
 
@@ -156,3 +157,17 @@ def test_a_start_past_the_end_is_refused(tmp_path) -> None:
         timeout=60,
     )
     assert out.returncode == 2 and "past the recording's end" in out.stderr, out.stderr
+
+
+def test_the_ui_line_says_where_the_replay_is_and_when_it_went_silent() -> None:
+    from groundstation.ui.timeline import timeline_html
+
+    st = m.ReplayStatus(
+        file="<b>x</b>.mcap", position_s=12.34, duration_s=30.0, speed=4.0, playing=False
+    )
+    fresh = timeline_html(st, 0.2)
+    assert 'data-position="12.340"' in fresh and 'data-playing="0"' in fresh
+    assert "paused" in fresh and "&lt;b&gt;x" in fresh and "<b>x</b>" not in fresh
+    assert "replay silent 5 s" in timeline_html(st, 5.0)
+    ended = timeline_html(m.ReplayStatus(**{**msgspec.structs.asdict(st), "ended": True}), 0.0)
+    assert "at the end" in ended

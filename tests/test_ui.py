@@ -200,6 +200,9 @@ def test_status_panels_show_mission_and_flag_stale_drone(op_page):
     assignment = op_page.locator('#gs-assignment tr[data-target="t1"]').inner_text()
     assert "d1" in assignment and "d2" in assignment
     wait_dom(op_page, "#gs-warnings", "d4: link stale")
+    # Not a replay's bus: no timeline (no Replay folder, no play/pause).
+    assert op_page.locator("#gs-replay").count() == 0
+    assert op_page.get_by_role("button", name="Pause").count() == 0
 
 
 def test_operator_mode_confirm_land_all_reaches_executive(op_page, world):
