@@ -3,7 +3,7 @@
 Every process authenticates to its router (Zenoh usrpwd) under the identity of its *role*; the
 router applies the block built here. Deny by default: a role may send (ingress to the router)
 only what its process sends, and every authenticated identity may receive (egress) everything of
-the fleet, so viewers watch all but can change nothing.
+the fleet, so viewers watch all but can change nothing (a replay's timeline aside).
 
 ====================  ===========================================================================
 role                  may send, besides subscribing and watching liveliness (everyone may)
