@@ -83,11 +83,15 @@ def test_happy_path_connect_takeoff_rc_land_three_drones() -> None:
         assert link.takeoff_all() == {i: None for i in ids}
         assert all(f.model.phase is Phase.FLYING for f in fleet)
         start = [f.model.position for f in fleet]
-        link.set_velocity_target("d0", 0.5, 0.0, 0.0)  # east
-        link.set_velocity_target("d1", 0.0, -0.5, 0.0)  # south
-        link.set_velocity_target("d2", 0.0, 0.0, 0.4)  # up
+        targets = {"d0": (0.5, 0.0, 0.0), "d1": (0.0, -0.5, 0.0), "d2": (0.0, 0.0, 0.4)}
         stop = threading.Event()
-        loop = threading.Thread(target=link.run_rc_loop, args=(stop,), kwargs={"rate_hz": 20})
+
+        def rc_stream() -> None:  # what the driver node does with fresh setpoints, at 20 Hz
+            while not stop.wait(0.05):
+                for i, v in targets.items():  # east, south, up
+                    link.send_velocity(i, *v)
+
+        loop = threading.Thread(target=rc_stream)
         loop.start()
         try:
             assert fleet[2].wait_until(lambda f: f.model.position[2] > start[2][2] + 0.3, 5.0)
@@ -295,9 +299,11 @@ def test_keepalive_keeps_a_flying_drone_from_auto_landing() -> None:
         assert all(f.applied_count("land") == 0 for f in fleet)
 
 
-def test_rc_loop_counts_as_keepalive_and_stale_target_hovers() -> None:
+def test_rc_counts_as_keepalive() -> None:
+    """Velocity rc at 2 Hz for 20 s: no keepalive needed, the drone never auto-lands. (Hover
+    and land on stale setpoints are the driver node's watchdog: test_tello_driver_node.py.)"""
     clock = ManualClock()
-    with setup(1, run=False, link_clock=clock, target_timeout_s=1.0) as (link, fleet, _):
+    with setup(1, run=False, link_clock=clock) as (link, fleet, _):
         fake = fleet[0]
         link.connect("d0")
         fake.model.takeoff()
@@ -305,15 +311,14 @@ def test_rc_loop_counts_as_keepalive_and_stale_target_hovers() -> None:
             fleet.step(0.05)
         with link._drones["d0"].cond:  # the link did not send this takeoff
             link._drones["d0"].flying = True
-        link.set_velocity_target("d0", 0.0, 0.3, 0.0)
         for k in range(1, 41):  # 20 s at 2 Hz
             clock.t += 0.5
             fleet.step(0.5)
-            assert link.rc_tick() == 1
+            link.send_velocity("d0", 0.0, 0.3, 0.0)
             assert link.keepalive() == []  # rc is recent enough
             assert fake.wait_until(lambda f, k=k: f.applied_count("rc") == k, 1.0)
         assert fake.model.phase is Phase.FLYING
-        assert fake.model.rc_command == (0, 0, 0, 0)  # target older than 1 s: hover
+        assert fake.model.rc_command == (0, 30, 0, 0)
 
 
 def test_emergency_stops_motors_even_during_a_pending_takeoff() -> None:

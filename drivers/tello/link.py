@@ -353,15 +353,6 @@ class _Owed:
     deadline: float  # time.monotonic
 
 
-@dataclass(frozen=True, slots=True)
-class _Target:
-    vx: float
-    vy: float
-    vz: float
-    yaw_rate_dps: float
-    set_at: float  # link clock
-
-
 class _Drone:
     def __init__(self, drone_id: str, ip: str) -> None:
         self.id = drone_id
@@ -373,7 +364,6 @@ class _Drone:
         self.owed: collections.deque[_Owed] = collections.deque(maxlen=64)
         self.state: TelloState | None = None
         self.flying = False
-        self.target: _Target | None = None
         self.last_command_at = -math.inf
         self.interrupts = 0  # emergencies sent past a request in flight
         self.last_rtt_ms: float | None = None
@@ -398,7 +388,6 @@ class TelloFleetLink:
         retries: int = 2,
         stale_window_s: float = 1.0,
         keepalive_interval_s: float = 5.0,
-        target_timeout_s: float = 1.0,
         stick_per_mps: float = 100.0,
         stick_per_mps_z: float = 100.0,
         stick_per_dps: float = 1.0,
@@ -437,7 +426,6 @@ class TelloFleetLink:
         self.retries = int(retries)
         self.stale_window_s = float(stale_window_s)
         self.keepalive_interval_s = float(keepalive_interval_s)
-        self.target_timeout_s = float(target_timeout_s)
         self.stick_per_mps = float(stick_per_mps)
         self.stick_per_mps_z = float(stick_per_mps_z)
         self.stick_per_dps = float(stick_per_dps)
@@ -661,7 +649,6 @@ class TelloFleetLink:
             log.warning("%s: land not acknowledged, but its state shows it on the ground", d.id)
         with d.cond:
             d.flying = False
-            d.target = None
 
     def _wait_grounded(self, d: _Drone, timeout_s: float) -> bool:
         def grounded() -> bool:
@@ -681,7 +668,6 @@ class TelloFleetLink:
         d = self._drone(drone_id)
         with d.cond:
             d.flying = False
-            d.target = None
         if d.request_lock.locked():
             log.warning("%s: emergency while a request is in flight: sent immediately", d.id)
             with d.cond:
@@ -725,9 +711,6 @@ class TelloFleetLink:
 
     def land_all(self, ids: Iterable[str] | None = None) -> dict[str, LinkError | None]:
         return self._for_all(self.land, ids)
-
-    def emergency_all(self, ids: Iterable[str] | None = None) -> dict[str, LinkError | None]:
-        return self._for_all(self.emergency, ids)
 
     # ---- rc ----------------------------------------------------------------------------------
     def send_rc(self, drone_id: str, a: object, b: object, c: object, d: object) -> float:
@@ -779,39 +762,6 @@ class TelloFleetLink:
             return self.send_rc(drone_id, math.nan, 0, 0, 0)
         return self.send_rc(drone_id, *rc)
 
-    def set_velocity_target(
-        self, drone_id: str, vx: float, vy: float, vz: float, yaw_rate_dps: float = 0.0
-    ) -> None:
-        """Latest velocity setpoint (world, m/s, deg/s) that rc_tick()/run_rc_loop() send."""
-        d = self._drone(drone_id)
-        with d.cond:
-            d.target = _Target(float(vx), float(vy), float(vz), float(yaw_rate_dps), self._clock())
-
-    def clear_velocity_target(self, drone_id: str) -> None:
-        d = self._drone(drone_id)
-        with d.cond:
-            d.target = None
-
-    def rc_tick(self, now: float | None = None) -> int:
-        """Send each flying drone's velocity target once (a hover if it is older than
-        `target_timeout_s`). Returns how many rc were sent."""
-        now = self._clock() if now is None else now
-        sent = 0
-        for d in self._drones.values():
-            with d.cond:
-                flying, target = d.flying, d.target
-            if not flying or target is None:
-                continue
-            try:
-                if now - target.set_at > self.target_timeout_s:
-                    self.send_rc(d.id, 0, 0, 0, 0)
-                else:
-                    self.send_velocity(d.id, target.vx, target.vy, target.vz, target.yaw_rate_dps)
-                sent += 1
-            except LinkError as exc:
-                log.warning("%s: rc not sent: %s", d.id, exc)
-        return sent
-
     def keepalive(self, now: float | None = None) -> list[str]:
         """Keep flying drones from auto-landing (15 s without a command).
 
@@ -839,23 +789,6 @@ class TelloFleetLink:
             finally:
                 d.request_lock.release()
         return served
-
-    def run_rc_loop(self, stop_event: threading.Event, rate_hz: float = 20.0) -> None:
-        """Until stop_event: rc_tick() and keepalive() at a fixed rate (paced in real time)."""
-        period = 1.0 / rate_hz
-        next_t = time.monotonic()
-        while not stop_event.is_set():
-            try:
-                self.rc_tick()
-                self.keepalive()
-            except Exception:  # the loop must not die
-                log.exception("rc loop error")
-            next_t += period
-            wait = next_t - time.monotonic()
-            if wait < 0.0:
-                next_t = time.monotonic()
-                wait = 0.0
-            stop_event.wait(wait)
 
     # ---- internals ---------------------------------------------------------------------------
     def _drone(self, drone_id: str) -> _Drone:
