@@ -12,7 +12,7 @@ import numpy as np
 
 from drivers.mocap.adapter import AdapterConfig, RangeAdapter
 from drivers.mocap.sources import BodySample, PoseFrame
-from drivers.tello.link import parse_state_packet
+from drivers.tello.sdk import parse_state_packet
 from groundstation import messages as m
 from groundstation.algorithms.dtse import RangeFrame
 from groundstation.errors import ConfigError

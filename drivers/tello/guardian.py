@@ -37,7 +37,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
-from drivers.tello.link import choose_bind_host, drone_addresses
+from drivers.tello.addresses import choose_bind_host, drone_addresses
 from groundstation.errors import GroundStationError
 from groundstation.scenario import load_scenario
 

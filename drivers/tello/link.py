@@ -1,22 +1,15 @@
 """Tello fleet link: every drone of a fleet in one process, through djitellopy 2.5.0 (unchanged).
 
-What djitellopy gives and what this module replaces
----------------------------------------------------
-djitellopy keeps process-wide module globals: one command socket (`client_socket`, bound to
-`('', 8889)`), a `drones` dict keyed by IP, and two receiver threads started by the first
-`Tello()`. Its traps, and the guard here:
+What djitellopy gives and what this link does instead (its set-up: :mod:`djitellopy_guard`):
 
 * Bind address. The wildcard bind collides with fake Tellos on `127.0.0.N:8889`. `open()` binds
   the command socket itself (to `127.0.0.1` when every drone address is loopback, else the
-  wildcard; port configurable, the drone replies to whatever port sent) and, before the first
-  `Tello` is made, assigns it to `djitellopy.tello.client_socket` with
-  `threads_initialized = True`, so djitellopy never binds its own sockets or starts its threads.
-  That is the only djitellopy setup (module globals, unavoidable); `close()` undoes it. One link
-  per process at a time.
+  wildcard; port configurable, the drone replies to whatever port sent) and hands it to
+  djitellopy; `close()` undoes that. One link per process at a time.
 * Receiver threads that die on one malformed packet (`except Exception: break`). They are
-  never started; this module runs one receiver thread (a `selectors` loop over the command and
-  state sockets) that validates every datagram (`parse_state_fields`), counts and drops bad
-  ones, and feeds good state into djitellopy's `drones[ip]['state']` so `Tello.get_*()` works.
+  never started; this link runs one receiver thread (a `selectors` loop over the command and
+  state sockets) that validates every datagram (:func:`sdk.parse_state_fields`), counts and drops
+  bad ones, and feeds good state into djitellopy's `drones[ip]['state']` so `Tello.get_*()` works.
 * `send_command_with_return` returns an error *string* on timeout, polls every 0.1 s, only takes
   int timeouts (`@enforce_types`) and never clears replies, so a late reply is taken for the
   next command. Requests here use djitellopy's `Tello.send_command_without_return` to send and
@@ -24,9 +17,10 @@ djitellopy keeps process-wide module globals: one command socket (`client_socket
   Stale replies: the buffer is cleared before each send; a command that timed out (or a
   fire-and-forget keepalive) leaves an "owed" reply, and the next request on that drone first
   waits (at most `stale_window_s`) for it and discards it; a reply that does not fit the command
-  (e.g. `ok` to `battery?`, or `unknown command: <other>`) is discarded too.
+  (:func:`sdk.reply_fits`: e.g. `ok` to `battery?`, or `unknown command: <other>`) is discarded.
 * `send_rc_control` silently drops rc within 1 ms of the previous one and rejects numpy ints;
-  `send_rc` here casts to int, clamps to -100..100 and turns NaN/inf into a hover.
+  `send_rc` here casts to int, clamps to -100..100 and turns NaN/inf into a hover
+  (:mod:`sticks`).
 
 Units and frames: world frame x east, y north, z up (m, m/s); yaw as the Tello reports it
 (deg, clockwise positive, 0 = power-on heading, assumed to be world +y). Angular rates given to
@@ -40,7 +34,6 @@ import collections
 import ipaddress
 import logging
 import math
-import re
 import selectors
 import socket
 import threading
@@ -48,283 +41,16 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
-import djitellopy.tello as _djt
-import numpy as np
 from djitellopy import Tello
 
-from groundstation.errors import (
-    CommandRejected,
-    CommandTimeout,
-    ConfigError,
-    GroundStationError,
-    LinkError,
-)
-
-if TYPE_CHECKING:
-    from groundstation.scenario import Scenario
+from drivers.tello import djitellopy_guard
+from drivers.tello.addresses import choose_bind_host
+from drivers.tello.sdk import TelloState, is_failure, parse_state_fields, reply_fits
+from drivers.tello.sticks import to_stick, velocity_to_rc
+from groundstation.errors import CommandRejected, CommandTimeout, ConfigError, LinkError
 
 log = logging.getLogger(__name__)
-
-MILLI_G_TO_MPS2 = 9.80665e-3
-TOF_OUT_OF_RANGE_CM = 6553
-# Serialises the process-wide djitellopy setup (its module globals) between links.
-_DJITELLOPY_SETUP_LOCK = threading.Lock()
-
-# ---- state packet parsing ----------------------------------------------------------------------
-_INT_RANGES: dict[str, tuple[int, int]] = {
-    "mid": (-2, 8),
-    "x": (-10000, 10000),
-    "y": (-10000, 10000),
-    "z": (-10000, 10000),
-    "pitch": (-180, 180),
-    "roll": (-180, 180),
-    "yaw": (-360, 360),
-    "vgx": (-1000, 1000),
-    "vgy": (-1000, 1000),
-    "vgz": (-1000, 1000),
-    "templ": (-50, 150),
-    "temph": (-50, 150),
-    "tof": (0, 65535),
-    "h": (-10000, 10000),
-    "bat": (0, 100),
-    "time": (0, 10_000_000),
-}
-_FLOAT_RANGES: dict[str, tuple[float, float]] = {
-    "baro": (-1000.0, 10000.0),
-    "agx": (-20000.0, 20000.0),
-    "agy": (-20000.0, 20000.0),
-    "agz": (-20000.0, 20000.0),
-}
-_REQUIRED = frozenset(
-    "pitch roll yaw vgx vgy vgz templ temph tof h bat baro time agx agy agz".split()
-)
-_INT_RE = re.compile(r"[+-]?\d+")
-_MPRY_RE = re.compile(r"[+-]?\d+,[+-]?\d+,[+-]?\d+")
-MAX_STATE_BYTES = 1024
-
-
-def parse_state_fields(data: bytes) -> dict[str, int | float | str] | None:
-    """Validate one state datagram; the fields with djitellopy's types, or None if malformed.
-
-    Malformed: not ASCII, a field without `:`, an unknown or repeated key, a missing SDK key
-    (mid/x/y/z/mpry are optional: SDK 1.3 drones omit them), a non-numeric, non-finite or
-    out-of-range value.
-    """
-    if not data or len(data) > MAX_STATE_BYTES:
-        return None
-    try:
-        text = data.decode("ascii").strip()
-    except UnicodeDecodeError:
-        return None
-    fields: dict[str, int | float | str] = {}
-    for part in text.split(";"):
-        part = part.strip()
-        if not part:
-            continue
-        key, sep, value = part.partition(":")
-        if not sep or key in fields:
-            return None
-        if key in _INT_RANGES:
-            if not _INT_RE.fullmatch(value):
-                return None
-            iv = int(value)
-            lo, hi = _INT_RANGES[key]
-            if not lo <= iv <= hi:
-                return None
-            fields[key] = iv
-        elif key in _FLOAT_RANGES:
-            try:
-                fv = float(value)
-            except ValueError:
-                return None
-            lo_f, hi_f = _FLOAT_RANGES[key]
-            if not (math.isfinite(fv) and lo_f <= fv <= hi_f):
-                return None
-            fields[key] = fv
-        elif key == "mpry":
-            if not _MPRY_RE.fullmatch(value):
-                return None
-            fields[key] = value
-        else:
-            return None
-    if not _REQUIRED <= fields.keys():
-        return None
-    return fields
-
-
-@dataclass(frozen=True, slots=True)
-class TelloState:
-    """One validated state packet in SI units.
-
-    Velocities are in the drone's power-on frame, NED-like (vgx forward, vgy right, vgz down);
-    `velocity_world_mps` maps them to the world frame assuming the drone was powered on facing
-    world +y. Accelerations: body (forward, right, down) specific force, m/s^2 (~(0, 0, -9.8)
-    at rest).
-    """
-
-    received_at: float  # link clock (s)
-    pitch_deg: float
-    roll_deg: float
-    yaw_deg: float  # clockwise positive, 0 = power-on heading
-    vgx_mps: float
-    vgy_mps: float
-    vgz_mps: float
-    temp_low_c: float
-    temp_high_c: float
-    tof_m: float | None  # None: out of range
-    height_m: float  # above the takeoff point
-    battery_pct: float
-    baro_m: float
-    motor_time_s: float
-    accel_mps2: tuple[float, float, float]
-    mission_pad_id: int  # -2: detection off, -1: none seen
-    mission_pad_xyz_m: tuple[float, float, float] | None
-
-    @classmethod
-    def from_fields(cls, f: Mapping[str, int | float | str], received_at: float) -> TelloState:
-        mid = int(f.get("mid", -2))
-        pad = (
-            (float(f["x"]) / 100.0, float(f["y"]) / 100.0, float(f["z"]) / 100.0)
-            if mid >= 0 and {"x", "y", "z"} <= f.keys()
-            else None
-        )
-        tof = int(f["tof"])
-        return cls(
-            received_at=received_at,
-            pitch_deg=float(f["pitch"]),
-            roll_deg=float(f["roll"]),
-            yaw_deg=float(f["yaw"]),
-            vgx_mps=float(f["vgx"]) / 10.0,
-            vgy_mps=float(f["vgy"]) / 10.0,
-            vgz_mps=float(f["vgz"]) / 10.0,
-            temp_low_c=float(f["templ"]),
-            temp_high_c=float(f["temph"]),
-            tof_m=None if tof >= TOF_OUT_OF_RANGE_CM else tof / 100.0,
-            height_m=float(f["h"]) / 100.0,
-            battery_pct=float(f["bat"]),
-            baro_m=float(f["baro"]),
-            motor_time_s=float(f["time"]),
-            accel_mps2=(
-                float(f["agx"]) * MILLI_G_TO_MPS2,
-                float(f["agy"]) * MILLI_G_TO_MPS2,
-                float(f["agz"]) * MILLI_G_TO_MPS2,
-            ),
-            mission_pad_id=mid,
-            mission_pad_xyz_m=pad,
-        )
-
-    def age_s(self, now: float) -> float:
-        """Seconds since this packet arrived (now on the link clock)."""
-        return now - self.received_at
-
-    @property
-    def velocity_world_mps(self) -> tuple[float, float, float]:
-        """(east, north, up) m/s, assuming the power-on heading was world +y."""
-        return (self.vgy_mps, self.vgx_mps, -self.vgz_mps)
-
-    @property
-    def temp_c(self) -> float:
-        return 0.5 * (self.temp_low_c + self.temp_high_c)
-
-
-def parse_state_packet(data: bytes, received_at: float) -> TelloState | None:
-    """Validate and convert one state datagram; None if malformed."""
-    fields = parse_state_fields(data)
-    return None if fields is None else TelloState.from_fields(fields, received_at)
-
-
-# ---- reply matching ----------------------------------------------------------------------------
-_QUERY_REPLY = {
-    "battery?": re.compile(r"\d+"),
-    "speed?": re.compile(r"\d+(\.\d+)?"),
-    "time?": re.compile(r"\d+s"),
-    "height?": re.compile(r"-?\d+dm"),
-    "temp?": re.compile(r"-?\d+~-?\d+C"),
-    "attitude?": re.compile(r"pitch:.*"),
-    "baro?": re.compile(r"-?\d+(\.\d+)?"),
-    "acceleration?": re.compile(r"agx:.*"),
-    "tof?": re.compile(r"\d+mm"),
-    "wifi?": re.compile(r"\d+"),
-    "sdk?": re.compile(r"\d+"),
-    "sn?": re.compile(r"(?=.*[A-Za-z])[A-Za-z0-9]+"),
-}
-
-
-def _is_failure(reply: str) -> bool:
-    low = reply.lower()
-    return low.startswith(("error", "unknown command", "out of range"))
-
-
-def reply_fits(command: str, reply: str) -> bool:
-    """Could `reply` be the drone's answer to `command`? (Used to discard stale replies.)"""
-    low = reply.lower()
-    if low.startswith("unknown command"):
-        echoed = reply.partition(":")[2].strip()
-        return echoed in ("", command.strip())
-    if _is_failure(reply):
-        return True
-    verb = command.split()[0]
-    if verb.endswith("?"):
-        pattern = _QUERY_REPLY.get(verb)
-        if pattern is not None:
-            return pattern.fullmatch(reply) is not None and low != "ok"
-        return low != "ok"
-    return low == "ok"
-
-
-# ---- rc ----------------------------------------------------------------------------------------
-def to_stick(value: object) -> int | None:
-    """One rc value as a Python int clamped to -100..100; None if NaN/inf.
-
-    Accepts Python and numpy ints and floats (floats are rounded); anything else is a TypeError.
-    """
-    if isinstance(value, bool | np.bool_):
-        raise TypeError("rc value must be a number, got bool")
-    if isinstance(value, int | np.integer):
-        x = int(value)
-    elif isinstance(value, float | np.floating):
-        f = float(value)
-        if not math.isfinite(f):
-            return None
-        x = round(f)
-    else:
-        raise TypeError(f"rc value must be a number, got {type(value).__name__}")
-    return max(-100, min(100, x))
-
-
-def velocity_to_rc(
-    vx: float,
-    vy: float,
-    vz: float,
-    yaw_rate_dps: float = 0.0,
-    *,
-    yaw_deg: float = 0.0,
-    stick_per_mps: float = 100.0,
-    stick_per_mps_z: float = 100.0,
-    stick_per_dps: float = 1.0,
-) -> tuple[int, int, int, int] | None:
-    """World velocity (m/s, x east, y north, z up) and yaw rate (deg/s, counter-clockwise
-    positive) -> rc (a right, b forward, c up, d clockwise), for a drone at Tello yaw `yaw_deg`.
-
-    Saturation keeps the horizontal direction (both horizontal sticks scaled together).
-    None if any input is not finite.
-    """
-    vals = (float(vx), float(vy), float(vz), float(yaw_rate_dps), float(yaw_deg))
-    if not all(math.isfinite(v) for v in vals):
-        return None
-    psi = math.radians(vals[4])
-    v_right = vals[0] * math.cos(psi) - vals[1] * math.sin(psi)
-    v_fwd = vals[0] * math.sin(psi) + vals[1] * math.cos(psi)
-    a = v_right * stick_per_mps
-    b = v_fwd * stick_per_mps
-    m = max(abs(a), abs(b))
-    if m > 100.0:
-        a, b = a * 100.0 / m, b * 100.0 / m
-    c = max(-100.0, min(100.0, vals[2] * stick_per_mps_z))
-    d = max(-100.0, min(100.0, -vals[3] * stick_per_dps))
-    return (round(a), round(b), round(c), round(d))
 
 
 # ---- per-drone bookkeeping ---------------------------------------------------------------------
@@ -471,11 +197,13 @@ class TelloFleetLink:
         cmd.setblocking(False)
         st.setblocking(False)
         try:
-            self._install_djitellopy(cmd)
+            tellos = djitellopy_guard.install(cmd, self._by_ip, self._drone_port)
         except BaseException:
             cmd.close()
             st.close()
             raise
+        for d in self._drones.values():
+            d.tello = tellos[d.ip]
         self._cmd_sock, self._state_sock = cmd, st
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
@@ -484,36 +212,6 @@ class TelloFleetLink:
         self._rx_thread = threading.Thread(target=self._rx_loop, name="tello-link-rx", daemon=True)
         self._rx_thread.start()
         return self
-
-    def _install_djitellopy(self, cmd_sock: socket.socket) -> None:
-        with _DJITELLOPY_SETUP_LOCK:
-            if getattr(_djt, "threads_initialized", False):
-                raise LinkError(
-                    "djitellopy is already set up in this process (another TelloFleetLink or "
-                    "a bare Tello()); only one link per process"
-                )
-            _djt.client_socket = cmd_sock
-            _djt.threads_initialized = True  # Tello() must not bind sockets or start threads
-            try:
-                for d in self._drones.values():
-                    tello = Tello(host=d.ip)
-                    tello.address = (d.ip, self._drone_port)
-                    d.tello = tello
-            except BaseException:
-                self._uninstall_djitellopy(locked=True)
-                raise
-
-    def _uninstall_djitellopy(self, locked: bool = False) -> None:
-        if not locked:
-            with _DJITELLOPY_SETUP_LOCK:
-                self._uninstall_djitellopy(locked=True)
-            return
-        for d in self._drones.values():
-            _djt.drones.pop(d.ip, None)
-            d.tello = None
-        if hasattr(_djt, "client_socket"):
-            del _djt.client_socket
-        _djt.threads_initialized = False
 
     def close(self) -> None:
         """Stop the receiver, close the sockets, undo the djitellopy setup. Does not land."""
@@ -527,7 +225,9 @@ class TelloFleetLink:
         for d in self._drones.values():
             with d.cond:
                 d.cond.notify_all()
-        self._uninstall_djitellopy()
+        djitellopy_guard.uninstall(self._by_ip)
+        for d in self._drones.values():
+            d.tello = None
         for s in (self._cmd_sock, self._state_sock, self._wake_r, self._wake_w):
             if s is not None:
                 s.close()
@@ -682,7 +382,7 @@ class TelloFleetLink:
             raise ValueError(f"not a read command: {question!r}")
         d = self._drone(drone_id)
         reply = self._request(d, question, self.command_timeout_s)
-        if _is_failure(reply):
+        if is_failure(reply):
             with d.cond:
                 d.n["rejected"] += 1
             raise CommandRejected(f"{d.id}: {question!r} answered {reply!r}")
@@ -997,26 +697,4 @@ class TelloFleetLink:
             d.state = st
             d.n["state_ok"] += 1
             d.cond.notify_all()
-        entry = _djt.drones.get(d.ip)
-        if entry is not None:
-            entry["state"] = fields  # what Tello.get_battery() etc. read
-
-
-def choose_bind_host(ips: Iterable[str]) -> str:
-    """'127.0.0.1' if every drone address is loopback, '' (wildcard) if none is."""
-    kinds = {ipaddress.IPv4Address(ip).is_loopback for ip in ips}
-    if kinds == {True}:
-        return "127.0.0.1"
-    if kinds == {False}:
-        return ""
-    raise ConfigError("drones", "mixes loopback and network addresses; use one link per kind")
-
-
-def drone_addresses(mission: Scenario, loopback_base: int | None) -> dict[str, str]:
-    """id -> IPv4. Dry run: 127.0.0.(base + i) like the fake Tellos; else the mission's."""
-    if loopback_base is not None:
-        return {d.id: f"127.0.0.{loopback_base + i}" for i, d in enumerate(mission.drones)}
-    missing = [f"drones[{i}].address" for i, d in enumerate(mission.drones) if not d.address]
-    if missing:
-        raise GroundStationError(f"{missing[0]}: every drone needs an address for a real flight")
-    return {d.id: d.address for d in mission.drones}  # type: ignore[misc]
+        djitellopy_guard.feed_state(d.ip, fields)

@@ -38,10 +38,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from drivers.tello.addresses import drone_addresses
 from drivers.tello.envelope import DroneEnvelope, EnvelopeLimits
 from drivers.tello.guardian import GuardianTimes, HeartbeatSender
 from drivers.tello.intake import SetpointGate
-from drivers.tello.link import TelloFleetLink, drone_addresses
+from drivers.tello.link import TelloFleetLink
 from drivers.tello.video_ports import video_streams
 from drivers.tello.watchdog import SetpointWatchdog
 from groundstation import bus, keys

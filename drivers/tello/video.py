@@ -35,8 +35,8 @@ import av
 import cv2
 import numpy as np
 
+from drivers.tello.addresses import drone_addresses
 from drivers.tello.h264 import FrameNumTracker
-from drivers.tello.link import drone_addresses
 from drivers.tello.video_ports import video_streams
 from groundstation import bus, keys
 from groundstation import messages as m

@@ -1,0 +1,217 @@
+"""The Tello SDK 2.0/3.0 wire format, seen from the controller: state packets (fields, ranges,
+units) and which reply answers which command. Pure: no sockets, threads or clocks.
+
+State packet: `key:value;` ASCII text, one datagram (~10 Hz to host:8890): angles deg, vgx/vgy/vgz
+dm/s, templ/temph degC, tof/h cm, bat %, baro m, time s, agx/agy/agz 0.001 g.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+MILLI_G_TO_MPS2 = 9.80665e-3
+TOF_OUT_OF_RANGE_CM = 6553
+
+# ---- state packet parsing ----------------------------------------------------------------------
+_INT_RANGES: dict[str, tuple[int, int]] = {
+    "mid": (-2, 8),
+    "x": (-10000, 10000),
+    "y": (-10000, 10000),
+    "z": (-10000, 10000),
+    "pitch": (-180, 180),
+    "roll": (-180, 180),
+    "yaw": (-360, 360),
+    "vgx": (-1000, 1000),
+    "vgy": (-1000, 1000),
+    "vgz": (-1000, 1000),
+    "templ": (-50, 150),
+    "temph": (-50, 150),
+    "tof": (0, 65535),
+    "h": (-10000, 10000),
+    "bat": (0, 100),
+    "time": (0, 10_000_000),
+}
+_FLOAT_RANGES: dict[str, tuple[float, float]] = {
+    "baro": (-1000.0, 10000.0),
+    "agx": (-20000.0, 20000.0),
+    "agy": (-20000.0, 20000.0),
+    "agz": (-20000.0, 20000.0),
+}
+_REQUIRED = frozenset(
+    "pitch roll yaw vgx vgy vgz templ temph tof h bat baro time agx agy agz".split()
+)
+_INT_RE = re.compile(r"[+-]?\d+")
+_MPRY_RE = re.compile(r"[+-]?\d+,[+-]?\d+,[+-]?\d+")
+MAX_STATE_BYTES = 1024
+
+
+def parse_state_fields(data: bytes) -> dict[str, int | float | str] | None:
+    """Validate one state datagram; the fields with djitellopy's types, or None if malformed.
+
+    Malformed: not ASCII, a field without `:`, an unknown or repeated key, a missing SDK key
+    (mid/x/y/z/mpry are optional: SDK 1.3 drones omit them), a non-numeric, non-finite or
+    out-of-range value.
+    """
+    if not data or len(data) > MAX_STATE_BYTES:
+        return None
+    try:
+        text = data.decode("ascii").strip()
+    except UnicodeDecodeError:
+        return None
+    fields: dict[str, int | float | str] = {}
+    for part in text.split(";"):
+        part = part.strip()
+        if not part:
+            continue
+        key, sep, value = part.partition(":")
+        if not sep or key in fields:
+            return None
+        if key in _INT_RANGES:
+            if not _INT_RE.fullmatch(value):
+                return None
+            iv = int(value)
+            lo, hi = _INT_RANGES[key]
+            if not lo <= iv <= hi:
+                return None
+            fields[key] = iv
+        elif key in _FLOAT_RANGES:
+            try:
+                fv = float(value)
+            except ValueError:
+                return None
+            lo_f, hi_f = _FLOAT_RANGES[key]
+            if not (math.isfinite(fv) and lo_f <= fv <= hi_f):
+                return None
+            fields[key] = fv
+        elif key == "mpry":
+            if not _MPRY_RE.fullmatch(value):
+                return None
+            fields[key] = value
+        else:
+            return None
+    if not _REQUIRED <= fields.keys():
+        return None
+    return fields
+
+
+@dataclass(frozen=True, slots=True)
+class TelloState:
+    """One validated state packet in SI units.
+
+    Velocities are in the drone's power-on frame, NED-like (vgx forward, vgy right, vgz down);
+    `velocity_world_mps` maps them to the world frame assuming the drone was powered on facing
+    world +y. Accelerations: body (forward, right, down) specific force, m/s^2 (~(0, 0, -9.8)
+    at rest).
+    """
+
+    received_at: float  # link clock (s)
+    pitch_deg: float
+    roll_deg: float
+    yaw_deg: float  # clockwise positive, 0 = power-on heading
+    vgx_mps: float
+    vgy_mps: float
+    vgz_mps: float
+    temp_low_c: float
+    temp_high_c: float
+    tof_m: float | None  # None: out of range
+    height_m: float  # above the takeoff point
+    battery_pct: float
+    baro_m: float
+    motor_time_s: float
+    accel_mps2: tuple[float, float, float]
+    mission_pad_id: int  # -2: detection off, -1: none seen
+    mission_pad_xyz_m: tuple[float, float, float] | None
+
+    @classmethod
+    def from_fields(cls, f: Mapping[str, int | float | str], received_at: float) -> TelloState:
+        mid = int(f.get("mid", -2))
+        pad = (
+            (float(f["x"]) / 100.0, float(f["y"]) / 100.0, float(f["z"]) / 100.0)
+            if mid >= 0 and {"x", "y", "z"} <= f.keys()
+            else None
+        )
+        tof = int(f["tof"])
+        return cls(
+            received_at=received_at,
+            pitch_deg=float(f["pitch"]),
+            roll_deg=float(f["roll"]),
+            yaw_deg=float(f["yaw"]),
+            vgx_mps=float(f["vgx"]) / 10.0,
+            vgy_mps=float(f["vgy"]) / 10.0,
+            vgz_mps=float(f["vgz"]) / 10.0,
+            temp_low_c=float(f["templ"]),
+            temp_high_c=float(f["temph"]),
+            tof_m=None if tof >= TOF_OUT_OF_RANGE_CM else tof / 100.0,
+            height_m=float(f["h"]) / 100.0,
+            battery_pct=float(f["bat"]),
+            baro_m=float(f["baro"]),
+            motor_time_s=float(f["time"]),
+            accel_mps2=(
+                float(f["agx"]) * MILLI_G_TO_MPS2,
+                float(f["agy"]) * MILLI_G_TO_MPS2,
+                float(f["agz"]) * MILLI_G_TO_MPS2,
+            ),
+            mission_pad_id=mid,
+            mission_pad_xyz_m=pad,
+        )
+
+    def age_s(self, now: float) -> float:
+        """Seconds since this packet arrived (now on the link clock)."""
+        return now - self.received_at
+
+    @property
+    def velocity_world_mps(self) -> tuple[float, float, float]:
+        """(east, north, up) m/s, assuming the power-on heading was world +y."""
+        return (self.vgy_mps, self.vgx_mps, -self.vgz_mps)
+
+    @property
+    def temp_c(self) -> float:
+        return 0.5 * (self.temp_low_c + self.temp_high_c)
+
+
+def parse_state_packet(data: bytes, received_at: float) -> TelloState | None:
+    """Validate and convert one state datagram; None if malformed."""
+    fields = parse_state_fields(data)
+    return None if fields is None else TelloState.from_fields(fields, received_at)
+
+
+# ---- reply matching ----------------------------------------------------------------------------
+_QUERY_REPLY = {
+    "battery?": re.compile(r"\d+"),
+    "speed?": re.compile(r"\d+(\.\d+)?"),
+    "time?": re.compile(r"\d+s"),
+    "height?": re.compile(r"-?\d+dm"),
+    "temp?": re.compile(r"-?\d+~-?\d+C"),
+    "attitude?": re.compile(r"pitch:.*"),
+    "baro?": re.compile(r"-?\d+(\.\d+)?"),
+    "acceleration?": re.compile(r"agx:.*"),
+    "tof?": re.compile(r"\d+mm"),
+    "wifi?": re.compile(r"\d+"),
+    "sdk?": re.compile(r"\d+"),
+    "sn?": re.compile(r"(?=.*[A-Za-z])[A-Za-z0-9]+"),
+}
+
+
+def is_failure(reply: str) -> bool:
+    low = reply.lower()
+    return low.startswith(("error", "unknown command", "out of range"))
+
+
+def reply_fits(command: str, reply: str) -> bool:
+    """Could `reply` be the drone's answer to `command`? (Used to discard stale replies.)"""
+    low = reply.lower()
+    if low.startswith("unknown command"):
+        echoed = reply.partition(":")[2].strip()
+        return echoed in ("", command.strip())
+    if is_failure(reply):
+        return True
+    verb = command.split()[0]
+    if verb.endswith("?"):
+        pattern = _QUERY_REPLY.get(verb)
+        if pattern is not None:
+            return pattern.fullmatch(reply) is not None and low != "ok"
+        return low != "ok"
+    return low == "ok"
