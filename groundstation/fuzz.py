@@ -12,16 +12,13 @@ import numpy as np
 
 from drivers.mocap.adapter import AdapterConfig, RangeAdapter
 from drivers.mocap.sources import BodySample, PoseFrame
-from drivers.tello.sdk import parse_state_packet
+from drivers.tello.sdk import STATE_KEYS, parse_state_packet
 from groundstation import messages as m
 from groundstation.algorithms.dtse import RangeFrame
 from groundstation.errors import ConfigError
 from groundstation.scenario import Scenario, load_scenario, parse_scenario
 from groundstation.sim import build_pipeline
 
-STATE_KEYS = (
-    "mid x y z mpry pitch roll yaw vgx vgy vgz templ temph tof h bat baro time agx agy agz".split()
-)
 NASTY = ["nan", "inf", "-inf", "1e999", "", "-", "0x10", "1e5", "-99999", "9" * 40, "ok", "1.5.2"]
 
 

@@ -25,17 +25,18 @@ import selectors
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 
-from sim_backend.tello_model import STATE_KEYS, TelloModel, TelloModelParams
+from drivers.tello import sdk
+from drivers.tello.sdk import format_state_packet
+from sim_backend.tello_model import TelloModel, TelloModelParams
 
 log = logging.getLogger(__name__)
 
 Address = tuple[str, int]
 SDK_PORT = 8889
-_INT_RE = re.compile(r"[+-]?\d+")
 _NUM_RE = re.compile(r"[+-]?\d+(\.\d+)?")
 _NOT_SUPPORTED = frozenset(
     "up down left right forward back cw ccw flip go curve jump motoron motoroff throwfly "
@@ -43,15 +44,6 @@ _NOT_SUPPORTED = frozenset(
 )
 _OK_ONLY = frozenset("keepalive mdirection setfps setbitrate setresolution".split())
 VIDEO_PORT = 11111  # where a Tello streams H.264 after `streamon` unless `port` moved it
-
-
-def format_state_packet(fields: Mapping[str, int | float | str]) -> bytes:
-    """SDK 2.0 state text: `mid:-2;...;agz:-1000.00;\\r\\n` (floats with 2 decimals)."""
-    parts = []
-    for key in STATE_KEYS:
-        v = fields[key]
-        parts.append(f"{key}:{v:.2f}" if isinstance(v, float) else f"{key}:{v}")
-    return (";".join(parts) + ";\r\n").encode("ascii")
 
 
 class FakeTello:
@@ -279,11 +271,11 @@ class FakeTello:
             for ev in events:
                 if ev == "takeoff_done":
                     for addr in self._pending_takeoff:
-                        self._reply("ok", addr, now)
+                        self._reply(sdk.OK, addr, now)
                     self._pending_takeoff.clear()
                 elif ev == "land_done":
                     for addr in self._pending_land:
-                        self._reply("ok", addr, now)
+                        self._reply(sdk.OK, addr, now)
                     self._pending_land.clear()
             self._cond.notify_all()
             return events
@@ -406,7 +398,7 @@ class FakeTello:
                 self._next_state_at = now
                 self._record("command", text)
                 self.model.note_command()
-                self._reply("ok", addr, now)
+                self._reply(sdk.OK, addr, now)
             else:
                 self.ignored_before_sdk += 1
             return
@@ -416,18 +408,15 @@ class FakeTello:
             self._apply_rc(tokens, text)
             return
         if self._reply_error:
-            self._reply("error", addr, now)
+            self._reply(sdk.ERROR, addr, now)
             return
         reply = self._dispatch(verb, tokens, text, addr)
         if reply is not None:
             self._reply(reply, addr, now)
 
     def _apply_rc(self, tokens: list[str], text: str) -> None:
-        if len(tokens) != 5 or not all(_INT_RE.fullmatch(t) for t in tokens[1:]):
-            self.rc_ignored += 1
-            return
-        vals = [int(t) for t in tokens[1:]]
-        if not all(-100 <= v <= 100 for v in vals):
+        vals = sdk.parse_rc(tokens)
+        if vals is None:
             self.rc_ignored += 1
             return
         self.model.note_command()
@@ -441,22 +430,22 @@ class FakeTello:
         if verb.endswith("?") and nargs == 0:
             reply = self._query(verb)
             if reply is None:
-                return f"unknown command: {text}"
+                return sdk.unknown_command(text)
             m.note_command()
             self._record(verb, text)
             return reply
         if verb in ("command", "takeoff", "land", "emergency", "stop", "mon", "moff") and nargs:
-            return f"unknown command: {text}"
+            return sdk.unknown_command(text)
         if verb == "command":
             m.note_command()
             self._record(verb, text)
-            return "ok"
+            return sdk.OK
         if verb == "takeoff":
             m.note_command()
             res = m.takeoff()
             if res is None:
                 self._pending_takeoff.append(addr)
-            if res is None or res == "ok":
+            if res is None or res == sdk.OK:
                 self._record(verb, text)
             return res
         if verb == "land":
@@ -468,7 +457,7 @@ class FakeTello:
                 self._pending_land.append(addr)
                 self._pending_takeoff.clear()
                 for a in had_takeoff:  # landing aborts the takeoff
-                    self._reply("error", a, self._clock())
+                    self._reply(sdk.ERROR, a, self._clock())
             return res
         if verb == "emergency":
             m.note_command()
@@ -476,65 +465,55 @@ class FakeTello:
             self._pending_takeoff.clear()
             self._pending_land.clear()
             self._record(verb, text)
-            return "ok"
+            return sdk.OK
         if verb == "stop":
             m.note_command()
             m.stop()
             self._record(verb, text)
-            return "ok"
+            return sdk.OK
         if verb in ("mon", "moff"):
             m.note_command()
             m.set_mission_pads(verb == "mon")
             self._record(verb, text)
-            return "ok"
+            return sdk.OK
         if verb == "speed" and nargs == 1:
             if not _NUM_RE.fullmatch(tokens[1]) or not 10.0 <= float(tokens[1]) <= 100.0:
                 return "out of range"
             m.note_command()
             self._speed_cmps = float(tokens[1])
             self._record(verb, text)
-            return "ok"
+            return sdk.OK
         if verb == "port" and nargs == 2 and self.sdk >= 30:  # SDK 3.0: port <state> <video>
-            if not all(_INT_RE.fullmatch(t) and 1025 <= int(t) <= 65535 for t in tokens[1:]):
-                return "error"
+            ports = sdk.parse_port(tokens)
+            if ports is None:
+                return sdk.ERROR
             m.note_command()
-            self._state_target = (self._state_target[0], int(tokens[1]))
-            self._video_port = int(tokens[2])
+            self._state_target = (self._state_target[0], ports[0])
+            self._video_port = ports[1]
             self._record(verb, text)
-            return "ok"
+            return sdk.OK
         if verb in ("streamon", "streamoff") and nargs == 0:
             m.note_command()
             self._streaming = verb == "streamon"
             self._record(verb, text)
-            return "ok"
+            return sdk.OK
         if verb in _OK_ONLY:
             m.note_command()
             self._record(verb, text)
-            return "ok"
+            return sdk.OK
         if verb in _NOT_SUPPORTED:
             m.note_command()
             return "error Not supported"
-        return f"unknown command: {text}"
+        return sdk.unknown_command(text)
 
     def _query(self, verb: str) -> str | None:
-        m = self.model
-        f = m.state_fields()
-        answers = {
-            "battery?": f"{f['bat']}",
-            "speed?": f"{self._speed_cmps:.1f}",
-            "time?": f"{f['time']}s",
-            "height?": f"{round(m.height_cm / 10)}dm",
-            "temp?": f"{f['templ']}~{f['temph']}C",
-            "attitude?": f"pitch:{f['pitch']};roll:{f['roll']};yaw:{f['yaw']};",
-            "baro?": f"{f['baro']:.2f}",
-            "acceleration?": f"agx:{f['agx']:.2f};agy:{f['agy']:.2f};agz:{f['agz']:.2f};",
-            "tof?": f"{int(f['tof']) * 10}mm",
-            "wifi?": "90",
-            "sdk?": f"{self.sdk}",
-            "sn?": self.serial,
-        }
-        ans = answers.get(verb)
-        return None if ans is None else ans + "\r\n"
+        return sdk.query_answer(
+            verb,
+            self.model.state_fields(),
+            speed_cmps=self._speed_cmps,
+            sdk=self.sdk,
+            serial=self.serial,
+        )
 
 
 class FakeTelloFleet:

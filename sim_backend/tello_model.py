@@ -11,8 +11,9 @@ Frames and conventions
   d -> yaw rate (clockwise positive). Stick -> speed: v = stick / stick_per_mps, saturated at
   max_speed_mps (horizontal, per axis) / max_vz_mps; the velocity follows it with a first-order
   lag of time constant `tau_s`.
-* State packet (`state_fields`) uses the SDK 2.0 keys and units: angles in deg, vgx/vgy/vgz in
-  dm/s, templ/temph in degC, tof/h in cm, bat in %, baro in m, time in s (motor-on time),
+* State packet (`state_fields`) uses the SDK 2.0 keys and units (drivers/tello/sdk.py): angles
+  in deg, vgx/vgy/vgz in dm/s, templ/temph in degC, tof/h in cm, bat in %, baro in m, time in s
+  (motor-on time),
   agx/agy/agz in 0.001 g. vgx/vgy/vgz are in the power-on frame, NED-like: vgx along the
   power-on forward axis (world +y), vgy along power-on right (world +x), vgz down (-world z).
   agx/agy/agz are the specific force in the yaw-rotated body frame (forward, right, down), so a
@@ -28,30 +29,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.tello.sdk import TOF_OUT_OF_RANGE_CM
+
 G = 9.80665
-STATE_KEYS: tuple[str, ...] = (
-    "mid",
-    "x",
-    "y",
-    "z",
-    "mpry",
-    "pitch",
-    "roll",
-    "yaw",
-    "vgx",
-    "vgy",
-    "vgz",
-    "templ",
-    "temph",
-    "tof",
-    "h",
-    "bat",
-    "baro",
-    "time",
-    "agx",
-    "agy",
-    "agz",
-)
 
 
 class Phase(enum.Enum):
@@ -90,9 +70,6 @@ class TelloModelParams:
     baro_offset_m: float = 50.0  # barometric altitude of the floor
     tof_offset_cm: int = 10  # the ToF sensor reads ~10 cm on the floor
     tof_max_m: float = 8.0  # beyond this the drone reports 6553
-
-
-TOF_OUT_OF_RANGE_CM = 6553
 
 
 def _wrap_deg(a: float) -> float:

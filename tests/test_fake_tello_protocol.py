@@ -10,8 +10,9 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
-from sim_backend.fake_tello import FakeTello, FakeTelloFleet, format_state_packet
-from sim_backend.tello_model import STATE_KEYS, Phase, TelloModel, TelloModelParams
+from drivers.tello.sdk import STATE_KEYS, format_state_packet
+from sim_backend.fake_tello import FakeTello, FakeTelloFleet
+from sim_backend.tello_model import Phase, TelloModel, TelloModelParams
 
 pytestmark = pytest.mark.timeout(30)
 

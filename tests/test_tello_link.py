@@ -21,10 +21,15 @@ from hypothesis import strategies as st
 
 from drivers.tello.addresses import choose_bind_host
 from drivers.tello.link import TelloFleetLink
-from drivers.tello.sdk import parse_state_fields, parse_state_packet, reply_fits
+from drivers.tello.sdk import (
+    format_state_packet,
+    parse_state_fields,
+    parse_state_packet,
+    reply_fits,
+)
 from drivers.tello.sticks import to_stick, velocity_to_rc
 from groundstation.errors import CommandRejected, CommandTimeout, ConfigError, LinkError
-from sim_backend.fake_tello import FakeTelloFleet, format_state_packet
+from sim_backend.fake_tello import FakeTelloFleet
 from sim_backend.tello_model import Phase, TelloModel, TelloModelParams
 
 pytestmark = pytest.mark.timeout(30)

@@ -46,7 +46,15 @@ from djitellopy import Tello
 
 from drivers.tello import djitellopy_guard
 from drivers.tello.addresses import choose_bind_host
-from drivers.tello.sdk import TelloState, is_failure, parse_state_fields, reply_fits
+from drivers.tello.sdk import (
+    OK,
+    TelloState,
+    format_port,
+    format_rc,
+    is_failure,
+    parse_state_fields,
+    reply_fits,
+)
 from drivers.tello.sticks import to_stick, velocity_to_rc
 from groundstation.errors import CommandRejected, CommandTimeout, ConfigError, LinkError
 
@@ -395,7 +403,7 @@ class TelloFleetLink:
         `streamon` (it would stream to 11111, where every such drone's stream would mix)."""
         d = self._drone(drone_id)
         state_port = self.state_address[1]
-        self._command(d, f"port {state_port} {int(video_port)}", self.command_timeout_s)
+        self._command(d, format_port(state_port, video_port), self.command_timeout_s)
         self._command(d, "streamon", self.command_timeout_s)
 
     def stop_video(self, drone_id: str) -> None:
@@ -429,7 +437,7 @@ class TelloFleetLink:
                 "%s: non-finite rc %r replaced by a hover", drone_id, (a, b, c, d)
             )
             vals = [0, 0, 0, 0]
-        t = self._send(drone, "rc {} {} {} {}".format(*vals))
+        t = self._send(drone, format_rc(*vals))  # type: ignore[arg-type]
         with drone.cond:
             drone.n["rc_sent"] += 1
         return t
@@ -519,7 +527,7 @@ class TelloFleetLink:
 
     def _command(self, d: _Drone, command: str, timeout_s: float) -> None:
         reply = self._request(d, command, timeout_s)
-        if reply.lower() != "ok":
+        if reply.lower() != OK:
             with d.cond:
                 d.n["rejected"] += 1
             raise CommandRejected(f"{d.id}: {command!r} answered {reply!r}")

@@ -1,8 +1,11 @@
-"""The Tello SDK 2.0/3.0 wire format, seen from the controller: state packets (fields, ranges,
-units) and which reply answers which command. Pure: no sockets, threads or clocks.
+"""The Tello SDK 2.0/3.0 wire format, the one definition used by the fleet link, the fake Tello
+(sim_backend) and the fuzzers: state packets (fields, order, ranges, units; formatting and
+parsing), command strings (`rc`, `port`) and replies (which reply answers which command, the
+query answers' formats). Pure: no sockets, threads or clocks.
 
-State packet: `key:value;` ASCII text, one datagram (~10 Hz to host:8890): angles deg, vgx/vgy/vgz
-dm/s, templ/temph degC, tof/h cm, bat %, baro m, time s, agx/agy/agz 0.001 g.
+State packet: `key:value;` ASCII text, one datagram (~10 Hz to host:8890), keys in
+:data:`STATE_KEYS` order: angles deg, vgx/vgy/vgz dm/s, templ/temph degC, tof/h cm, bat %, baro m,
+time s, agx/agy/agz 0.001 g; floats with 2 decimals; ends with `;\\r\\n`.
 """
 
 from __future__ import annotations
@@ -13,7 +16,33 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 MILLI_G_TO_MPS2 = 9.80665e-3
-TOF_OUT_OF_RANGE_CM = 6553
+TOF_OUT_OF_RANGE_CM = 6553  # tof beyond the sensor's range
+OK = "ok"
+ERROR = "error"
+STATE_KEYS: tuple[str, ...] = (
+    "mid",
+    "x",
+    "y",
+    "z",
+    "mpry",
+    "pitch",
+    "roll",
+    "yaw",
+    "vgx",
+    "vgy",
+    "vgz",
+    "templ",
+    "temph",
+    "tof",
+    "h",
+    "bat",
+    "baro",
+    "time",
+    "agx",
+    "agy",
+    "agz",
+)
+"""SDK 2.0 state keys in packet order (mid/x/y/z/mpry: mission pads; SDK 1.3 omits them)."""
 
 # ---- state packet parsing ----------------------------------------------------------------------
 _INT_RANGES: dict[str, tuple[int, int]] = {
@@ -40,12 +69,19 @@ _FLOAT_RANGES: dict[str, tuple[float, float]] = {
     "agy": (-20000.0, 20000.0),
     "agz": (-20000.0, 20000.0),
 }
-_REQUIRED = frozenset(
-    "pitch roll yaw vgx vgy vgz templ temph tof h bat baro time agx agy agz".split()
-)
+_REQUIRED = frozenset(STATE_KEYS) - {"mid", "x", "y", "z", "mpry"}
 _INT_RE = re.compile(r"[+-]?\d+")
 _MPRY_RE = re.compile(r"[+-]?\d+,[+-]?\d+,[+-]?\d+")
 MAX_STATE_BYTES = 1024
+
+
+def format_state_packet(fields: Mapping[str, int | float | str]) -> bytes:
+    """SDK 2.0 state text: `mid:-2;...;agz:-1000.00;\\r\\n` (floats with 2 decimals)."""
+    parts = []
+    for key in STATE_KEYS:
+        v = fields[key]
+        parts.append(f"{key}:{v:.2f}" if isinstance(v, float) else f"{key}:{v}")
+    return (";".join(parts) + ";\r\n").encode("ascii")
 
 
 def parse_state_fields(data: bytes) -> dict[str, int | float | str] | None:
@@ -215,3 +251,61 @@ def reply_fits(command: str, reply: str) -> bool:
             return pattern.fullmatch(reply) is not None and low != "ok"
         return low != "ok"
     return low == "ok"
+
+
+def unknown_command(text: str) -> str:
+    """The reply to a command the drone does not know (it echoes the command)."""
+    return f"unknown command: {text}"
+
+
+def query_answer(
+    verb: str, f: Mapping[str, int | float | str], *, speed_cmps: float, sdk: int, serial: str
+) -> str | None:
+    """The drone's answer to a read command (`battery?` ...) given its state fields `f`;
+    None for an unknown query. What :func:`reply_fits` accepts for that query."""
+    answers = {
+        "battery?": f"{f['bat']}",
+        "speed?": f"{speed_cmps:.1f}",
+        "time?": f"{f['time']}s",
+        "height?": f"{round(int(f['h']) / 10)}dm",
+        "temp?": f"{f['templ']}~{f['temph']}C",
+        "attitude?": f"pitch:{f['pitch']};roll:{f['roll']};yaw:{f['yaw']};",
+        "baro?": f"{f['baro']:.2f}",
+        "acceleration?": f"agx:{f['agx']:.2f};agy:{f['agy']:.2f};agz:{f['agz']:.2f};",
+        "tof?": f"{int(f['tof']) * 10}mm",
+        "wifi?": "90",
+        "sdk?": f"{sdk}",
+        "sn?": serial,
+    }
+    ans = answers.get(verb)
+    return None if ans is None else ans + "\r\n"
+
+
+# ---- commands ----------------------------------------------------------------------------------
+def format_rc(a: int, b: int, c: int, d: int) -> str:
+    """`rc a b c d`: right, forward, up, yaw clockwise; ints in -100..100 (no reply)."""
+    return f"rc {a} {b} {c} {d}"
+
+
+def parse_rc(tokens: list[str]) -> tuple[int, int, int, int] | None:
+    """The four sticks of `rc a b c d` split into tokens; None unless four ints in -100..100."""
+    if len(tokens) != 5 or not all(_INT_RE.fullmatch(t) for t in tokens[1:]):
+        return None
+    a, b, c, d = (int(t) for t in tokens[1:])
+    if not all(-100 <= v <= 100 for v in (a, b, c, d)):
+        return None
+    return a, b, c, d
+
+
+def format_port(state_port: int, video_port: int) -> str:
+    """SDK 3.0 `port <state> <video>`: where the drone sends state and H.264 from now on."""
+    return f"port {int(state_port)} {int(video_port)}"
+
+
+def parse_port(tokens: list[str]) -> tuple[int, int] | None:
+    """(state, video) of `port <state> <video>` split into tokens; None unless both 1025..65535."""
+    if len(tokens) != 3 or not all(
+        _INT_RE.fullmatch(t) and 1025 <= int(t) <= 65535 for t in tokens[1:]
+    ):
+        return None
+    return int(tokens[1]), int(tokens[2])
