@@ -18,8 +18,9 @@ What it runs (until SIGINT/SIGTERM, then it closes every socket and the Zenoh se
   represents; and a :class:`~groundstation.messages.SimTruth` on ``keys.sim_truth(fleet)`` at
   ``--truth-hz``;
 * holds the liveliness token ``keys.alive(fleet, "sim_backend")``;
-* answers fault-injection queries on :func:`fault_key` (``gs/<fleet>/sim/fault``): JSON
-  :class:`FaultRequest` in, :class:`FaultReply` out (see :func:`request_fault` for a client).
+* answers fault-injection queries on :func:`fault_key` (``gs/<fleet>/sim/fault``):
+  :class:`~groundstation.messages.FaultRequest` in, :class:`~groundstation.messages.FaultReply`
+  out (see :func:`request_fault` for a client).
 
 Fault actions (``drone`` None means every drone; ``value`` as listed):
 
@@ -39,8 +40,10 @@ mocap_dropout    omit the body (a drone's, or a *target's* if ``drone`` names a 
 clear            undo every fault of the drone(s) (and every mocap dropout if drone is None)
 ===============  =====================================================================
 
-A bad request (not JSON, unknown field or action, bad id, unknown drone, value missing or out of
-range) gets ``FaultReply(ok=False, error=...)``; nothing is changed.
+A request the schema refuses (not JSON, unknown action, bad id, non-finite value) gets an error
+reply (``invalid FaultRequest``, counted like any bad payload); one it accepts that makes no sense
+(unknown drone, value missing or out of range) gets ``m.FaultReply(ok=False, error=...)``. Either
+way nothing is changed.
 """
 
 from __future__ import annotations
@@ -53,9 +56,8 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from typing import Annotated, Any, BinaryIO, Final, Literal
+from typing import Any, BinaryIO, Final
 
-import msgspec
 import numpy as np
 import zenoh
 
@@ -71,10 +73,7 @@ from sim_backend.video import VideoStreamer
 from sim_backend.world import TargetField
 
 __all__ = [
-    "FAULT_ACTIONS",
     "PROCESS_NAME",
-    "FaultReply",
-    "FaultRequest",
     "SimBackend",
     "SimWorld",
     "build_parser",
@@ -89,86 +88,13 @@ log = logging.getLogger("sim_backend")
 PROCESS_NAME: Final = "sim_backend"
 """Liveliness token name and ``src`` of every message this process publishes."""
 
-MAX_FAULT_PAYLOAD: Final = 4096
-"""Fault requests larger than this (bytes) are refused before parsing."""
-
 GARBAGE_KINDS: Final = ("binary", "missing_keys", "bad_values", "truncated")
-
-FAULT_ACTIONS: Final = (
-    "mute",
-    "unmute",
-    "reply_delay",
-    "reply_error",
-    "loss",
-    "jitter",
-    "battery",
-    "garbage_state",
-    "mocap_dropout",
-    "clear",
-)
-FaultAction = Literal[
-    "mute",
-    "unmute",
-    "reply_delay",
-    "reply_error",
-    "loss",
-    "jitter",
-    "battery",
-    "garbage_state",
-    "mocap_dropout",
-    "clear",
-]
 
 
 def fault_key(fleet: str) -> str:
-    """``gs/<fleet>/sim/fault``: queryable of the sim backend; FaultRequest in, FaultReply out."""
+    """``gs/<fleet>/sim/fault``: queryable of the sim backend; m.FaultRequest in, m.FaultReply
+    out."""
     return keys.sim_fault(fleet)
-
-
-# ---------------------------------------------------------------------------------------------
-# Fault request / reply (JSON, strict)
-# ---------------------------------------------------------------------------------------------
-
-
-class FaultRequest(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
-    """One fault to inject. JSON: ``{"action": "mute", "drone": "tello2", "value": null}``."""
-
-    action: FaultAction
-    drone: Annotated[str, msgspec.Meta(pattern=m.ID_PATTERN)] | None = None
-    """Drone id (for mocap_dropout also a target id); None: every drone."""
-    value: float | None = None
-    """The action's parameter (see the module docstring); units s, %, probability or count."""
-
-
-class FaultReply(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
-    """The backend's answer to a FaultRequest."""
-
-    ok: bool
-    action: str = ""
-    drones: list[str] = []
-    """Ids the fault was applied to (drones, or bodies' owners for mocap_dropout)."""
-    error: str = ""
-    """Empty when ok; else why nothing was changed."""
-
-
-_FAULT_DECODER: Final = msgspec.json.Decoder(FaultRequest)
-_REPLY_DECODER: Final = msgspec.json.Decoder(FaultReply)
-_ENCODER: Final = msgspec.json.Encoder()
-
-
-def decode_fault_request(data: bytes) -> FaultRequest | str:
-    """The request, or a short reason why it is refused. Never raises."""
-    if len(data) > MAX_FAULT_PAYLOAD:
-        return f"payload of {len(data)} bytes > {MAX_FAULT_PAYLOAD}"
-    try:
-        req = _FAULT_DECODER.decode(data)
-    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
-        return f"invalid fault request: {str(exc)[:160]}"
-    except Exception as exc:  # pragma: no cover - msgspec raises only the above
-        return f"invalid fault request: {exc!r}"[:200]
-    if req.value is not None and not math.isfinite(req.value):
-        return "value must be a finite number"
-    return req
 
 
 def request_fault(
@@ -179,22 +105,17 @@ def request_fault(
     value: float | None = None,
     *,
     timeout_s: float = 3.0,
-) -> FaultReply | None:
-    """Send one fault request to the backend of `fleet`; the reply, or None (no answer)."""
-    payload = _ENCODER.encode({"action": action, "drone": drone, "value": value})
+    src: str = "fault_client",
+) -> m.FaultReply | None:
+    """Send one fault request to the backend of `fleet`; the reply, or None (no valid answer:
+    the request was invalid, e.g. an unknown action, or nobody answered; the reason is logged)."""
+    req = bus.Requester(
+        session, fault_key(fleet), m.FaultRequest, m.FaultReply, src=src, timeout_s=timeout_s
+    )
     try:
-        replies = session.get(fault_key(fleet), payload=payload, timeout=timeout_s)
-        for reply in replies:
-            ok = reply.ok
-            if ok is None:
-                continue
-            try:
-                return _REPLY_DECODER.decode(ok.payload.to_bytes())
-            except (msgspec.DecodeError, msgspec.ValidationError):
-                log.warning("invalid fault reply")
-    except zenoh.ZError as exc:
-        log.warning("fault query failed: %s", exc)
-    return None
+        return req.request(m.FaultRequest(action=action, drone=drone, value=value))  # type: ignore[arg-type]
+    finally:
+        req.close()
 
 
 def wait_for_fault_server(session: zenoh.Session, fleet: str, timeout_s: float = 5.0) -> bool:
@@ -421,7 +342,7 @@ class SimWorld:
         return m.SimTruth(frame=frame, drones=drones, targets=targets)
 
     # ---- faults --------------------------------------------------------------------------------
-    def apply_fault(self, req: FaultRequest) -> FaultReply:
+    def apply_fault(self, req: m.FaultRequest) -> m.FaultReply:
         """Apply one fault (any thread). Validates everything before changing anything."""
         action, value = req.action, req.value
         if action == "mocap_dropout":
@@ -431,10 +352,10 @@ class SimWorld:
         elif req.drone in self._by_drone:
             names = [req.drone]
         else:
-            return FaultReply(ok=False, action=action, error=f"unknown drone {req.drone!r}")
+            return m.FaultReply(ok=False, action=action, error=f"unknown drone {req.drone!r}")
 
-        def bad(text: str) -> FaultReply:
-            return FaultReply(ok=False, action=action, error=text)
+        def bad(text: str) -> m.FaultReply:
+            return m.FaultReply(ok=False, action=action, error=text)
 
         if action in ("reply_delay", "loss", "jitter", "battery") and value is None:
             return bad(f"{action} needs a value")
@@ -485,12 +406,12 @@ class SimWorld:
             with self._dropout_lock:
                 self._dropout_until.clear()
                 self._dropout_all_until = -math.inf
-        return FaultReply(ok=True, action=action, drones=names)
+        return m.FaultReply(ok=True, action=action, drones=names)
 
-    def _mocap_dropout(self, req: FaultRequest) -> FaultReply:
+    def _mocap_dropout(self, req: m.FaultRequest) -> m.FaultReply:
         value = req.value
         if value is None or not 0.0 <= value <= 3600.0:
-            return FaultReply(
+            return m.FaultReply(
                 ok=False, action=req.action, error="mocap_dropout needs a value in [0, 3600] s"
             )
         with self._dropout_lock:
@@ -499,14 +420,14 @@ class SimWorld:
                 self._dropout_all_until = until
                 if value == 0.0:
                     self._dropout_until.clear()
-                return FaultReply(ok=True, action=req.action, drones=[*self.drone_ids])
+                return m.FaultReply(ok=True, action=req.action, drones=[*self.drone_ids])
             body = self._drone_body.get(req.drone) or self._target_body.get(req.drone)
             if body is None:
-                return FaultReply(
+                return m.FaultReply(
                     ok=False, action=req.action, error=f"unknown drone or target {req.drone!r}"
                 )
             self._dropout_until[body] = until
-        return FaultReply(ok=True, action=req.action, drones=[req.drone])
+        return m.FaultReply(ok=True, action=req.action, drones=[req.drone])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -562,37 +483,21 @@ class SimBackend:
             session, keys.sim_truth(fleet), m.SimTruth, src=PROCESS_NAME
         )
         self._token = bus.declare_alive(session, keys.alive(fleet, PROCESS_NAME))
-        self._fault_key = fault_key(fleet)
-        self._queryable = session.declare_queryable(self._fault_key, self._on_fault_query)
+        self._fault_server = bus.serve(
+            session, fault_key(fleet), m.FaultRequest, self._on_fault, src=PROCESS_NAME
+        )
 
     # ---- faults over the bus ---------------------------------------------------------------------
-    def _on_fault_query(self, query: zenoh.Query) -> None:
-        # Zenoh thread: applying a fault only flips switches under short locks.
-        try:
-            self.fault_requests += 1
-            payload = query.payload
-            data = payload.to_bytes() if payload is not None else b""
-            req = decode_fault_request(data)
-            if isinstance(req, str):
-                reply = FaultReply(ok=False, error=req)
-            else:
-                reply = self.world.apply_fault(req)
-            if not reply.ok:
-                self.fault_errors += 1
-                log.warning("fault request refused: %s", reply.error)
-            else:
-                log.info(
-                    "fault %s applied to %s (value %s)",
-                    reply.action,
-                    reply.drones,
-                    None if isinstance(req, str) else req.value,
-                )
-            query.reply(self._fault_key, _ENCODER.encode(reply))
-        except Exception:
-            log.exception("answering a fault query failed")
-        finally:
-            with contextlib.suppress(Exception):
-                query.drop()
+    def _on_fault(self, req: m.FaultRequest) -> m.FaultReply:
+        # A bus worker thread: applying a fault only flips switches under short locks.
+        self.fault_requests += 1
+        reply = self.world.apply_fault(req)
+        if not reply.ok:
+            self.fault_errors += 1
+            log.warning("fault request refused: %s", reply.error)
+        else:
+            log.info("fault %s applied to %s (value %s)", reply.action, reply.drones, req.value)
+        return reply
 
     # ---- loop -----------------------------------------------------------------------------------
     def _t_truth(self, k: int) -> float:
@@ -657,8 +562,7 @@ class SimBackend:
         self.truth_written += 1
 
     def close(self) -> None:
-        with contextlib.suppress(Exception):
-            self._queryable.undeclare()
+        self._fault_server.close()
         self._mocap_pub.close()
         self._truth_pub.close()
         with contextlib.suppress(Exception):

@@ -151,6 +151,8 @@ def samples() -> list[m.Message]:
         m.VideoFrame(
             drone="d1", jpeg=b"\xff\xd8\xff\xd9", width=320, height=240, arrived=STAMP, frame=3
         ),
+        m.FaultRequest(action="loss", drone="d1", value=0.2),
+        m.FaultReply(ok=True, action="loss", drones=["d1"]),
     ]
 
 

@@ -19,22 +19,15 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import msgspec
 import numpy as np
 import pytest
 import zenoh
 
 from groundstation import bus, keys
 from groundstation import messages as m
+from groundstation.messages import FaultRequest
 from groundstation.scenario import load_scenario, parse_scenario
-from sim_backend.backend import (
-    FaultRequest,
-    SimWorld,
-    decode_fault_request,
-    fault_key,
-    request_fault,
-    wait_for_fault_server,
-)
+from sim_backend.backend import SimWorld, fault_key, request_fault, wait_for_fault_server
 from sim_backend.tello_model import Phase
 
 pytestmark = pytest.mark.timeout(60)
@@ -59,21 +52,24 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
 # ---------------------------------------------------------------------------------------------
 
 
+def _fault_json(body: bytes) -> bytes:
+    return body[:-1] + b', "type": "fault_request", "v": 1, "stamp": 1.0, "seq": 0, "src": "t"}'
+
+
 def test_fault_request_is_strict() -> None:
-    ok = decode_fault_request(b'{"action": "mute", "drone": "tello2"}')
-    assert ok == FaultRequest(action="mute", drone="tello2", value=None)
+    ok = m.decode(_fault_json(b'{"action": "mute", "drone": "tello2"}'), FaultRequest)
+    assert ok is not None and (ok.action, ok.drone, ok.value) == ("mute", "tello2", None)
     for bad in (
         b"not json",
-        b'{"action": "nuke"}',
-        b'{"action": "mute", "extra": 1}',
-        b'{"action": "mute", "drone": "a/b"}',
-        b'{"action": "loss", "value": "high"}',
-        b'{"action": "loss", "value": NaN}',
-        b'{"action": "loss", "value": 1e999}',
-        b'{"drone": "tello1"}',
-        b"x" * 5000,
+        _fault_json(b'{"action": "nuke"}'),
+        _fault_json(b'{"action": "mute", "drone": "a/b"}'),
+        _fault_json(b'{"action": "loss", "value": "high"}'),
+        _fault_json(b'{"action": "loss", "value": NaN}'),
+        _fault_json(b'{"action": "loss", "value": 1e999}'),
+        _fault_json(b'{"drone": "tello1"}'),
+        b"x" * (m.MAX_PAYLOAD_BYTES + 1),
     ):
-        assert isinstance(decode_fault_request(bad), str), bad
+        assert m.decode(bad, FaultRequest) is None, bad
     assert fault_key("f1") == "gs/f1/sim/fault"
 
 
@@ -384,14 +380,13 @@ def test_bad_fault_requests_get_an_error_reply(backend: Backend) -> None:
         ("mute", "nobody", None),
         ("loss", "tello1", 2.0),
         ("reply_delay", None, None),
-        ("explode", None, None),
     ):
         rep = request_fault(backend.session, FLEET, action, drone, value)
         assert rep is not None and not rep.ok and rep.error, (action, rep)
+    assert request_fault(backend.session, FLEET, "explode") is None  # the schema refuses it
     replies = list(backend.session.get(fault_key(FLEET), payload=b"{not json", timeout=WAIT))
-    assert len(replies) == 1 and replies[0].ok is not None
-    body = msgspec.json.decode(replies[0].ok.payload.to_bytes())
-    assert body["ok"] is False and "invalid" in body["error"]
+    assert len(replies) == 1 and replies[0].err is not None
+    assert "invalid FaultRequest" in replies[0].err.payload.to_string()
 
 
 def test_mocap_dropout_hides_a_body_for_a_while(backend: Backend) -> None:
