@@ -12,10 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import describe
-
-from groundstation import fuzz
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent / "tests"))
+from helpers import fuzz  # noqa: E402
+from machine import describe  # noqa: E402
 
 
 def run(name: str, make, check, cases: int, rng: np.random.Generator) -> bool:

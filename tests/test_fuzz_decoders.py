@@ -2,10 +2,9 @@
 thousand cases here; `./run.sh bench fuzz_decoders` runs 100,000+ per decoder)."""
 
 import numpy as np
+from helpers import fuzz
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from groundstation import fuzz
 
 seeds = st.integers(min_value=0, max_value=2**32 - 1)
 

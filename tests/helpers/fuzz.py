@@ -1,11 +1,13 @@
-"""Input generators and checks for fuzzing every decoder (tests run a few thousand cases,
-`bench/fuzz_decoders.py` hundreds of thousands). Each `check_*` feeds one case to a decoder and
-raises AssertionError only if the decoder broke its contract: an exception other than the
-documented one, or a non-finite value let through."""
+"""Input generators and checks for fuzzing every decoder (tests/test_fuzz_decoders.py runs a few
+thousand cases, `bench/fuzz_decoders.py` hundreds of thousands). Each `check_*` feeds one case to
+a decoder and raises :class:`ContractBroken` only if the decoder broke its contract (a non-finite
+value let through); any other exception escaping the decoder is a break too and propagates."""
 
 from __future__ import annotations
 
+import functools
 import math
+from importlib import resources
 
 import msgspec
 import numpy as np
@@ -18,6 +20,11 @@ from groundstation.algorithms.dtse import RangeFrame
 from groundstation.errors import ConfigError
 from groundstation.scenario import Scenario, load_scenario, parse_scenario
 from groundstation.sim import build_pipeline
+
+
+class ContractBroken(AssertionError):
+    """A decoder let through what its contract refuses; the message names what and the input."""
+
 
 NASTY = ["nan", "inf", "-inf", "1e999", "", "-", "0x10", "1e5", "-99999", "9" * 40, "ok", "1.5.2"]
 
@@ -44,27 +51,21 @@ def check_tello_packet(data: bytes) -> None:
     st = parse_state_packet(data, 0.0)
     if st is not None:
         for name in ("pitch_deg", "yaw_deg", "vgx_mps", "battery_pct", "height_m", "baro_m"):
-            assert math.isfinite(getattr(st, name)), (name, data)
+            if not math.isfinite(getattr(st, name)):
+                raise ContractBroken(f"state packet gave {name}={getattr(st, name)}: {data!r}")
 
 
-_BASE_MISSION = None
-
-
-def _mission_lines() -> list[str]:
-    from importlib import resources
-
+@functools.cache
+def _mission_lines() -> tuple[str, ...]:
     text = (
         resources.files("groundstation") / "scenarios" / "paper-sec5-obstacles.toml"
     ).read_text()
-    return text.splitlines()
+    return tuple(text.splitlines())
 
 
 def mission_text(rng: np.random.Generator) -> str:
     """A scenario file with a few lines mutated: values replaced, keys renamed or removed."""
-    global _BASE_MISSION
-    if _BASE_MISSION is None:
-        _BASE_MISSION = _mission_lines()
-    lines = list(_BASE_MISSION)
+    lines = list(_mission_lines())
     for _ in range(int(rng.integers(1, 4))):
         k = int(rng.integers(0, len(lines)))
         line = lines[k]
@@ -93,7 +94,8 @@ def check_mission_text(text: str) -> None:
 
 def _check_all_finite(obj: object) -> None:
     if isinstance(obj, float):
-        assert math.isfinite(obj), obj
+        if not math.isfinite(obj):
+            raise ContractBroken(f"a parsed mission holds {obj}")
     elif isinstance(obj, msgspec.Struct):
         for name in obj.__struct_fields__:
             _check_all_finite(getattr(obj, name))
@@ -130,7 +132,12 @@ class MocapFuzzer:
     def check(self, frame: PoseFrame) -> None:
         out = self.adapter.process(frame, frame.stamp + 0.001)
         for msg in [*out.poses, *([out.frame] if out.frame is not None else [])]:
-            m.encode(m.stamped(msg, src="fuzz", seq=0, stamp=frame.stamp))  # finite, in range
+            try:
+                m.encode(m.stamped(msg, src="fuzz", seq=0, stamp=frame.stamp))  # finite, in range
+            except m.InvalidMessage as exc:
+                raise ContractBroken(
+                    f"the adapter produced an invalid {type(msg).__name__}: {exc}"
+                ) from exc
 
 
 class PipelineFuzzer:
@@ -163,4 +170,5 @@ class PipelineFuzzer:
         out = self.pipe.step(self.tau, 0.05, pos, vel, frame, np.zeros((0, 2)), np.zeros(0))
         ok = np.all(np.isfinite(pos), axis=1)
         sp = out.velocity_setpoint[ok]
-        assert np.all(np.isfinite(sp)), sp
+        if not np.all(np.isfinite(sp)):
+            raise ContractBroken(f"non-finite setpoint left the pipeline: {sp.tolist()}")
