@@ -22,9 +22,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import describe
 
 from groundstation.algorithms.cbaa import cbaa_two_per_target
-from groundstation.pipeline import EncirclementPipeline
+from groundstation.pipeline import EncirclementPipeline, build_pipeline
 from groundstation.scenario import Scenario, load_scenario, parse_scenario
-from groundstation.sim import build_pipeline, run_scenario
+from groundstation.sim import run_scenario
 
 
 class TimedPipeline(EncirclementPipeline):

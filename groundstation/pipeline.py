@@ -7,6 +7,7 @@ hardware-in-the-loop dry run and real flights all drive this same class.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -27,6 +28,9 @@ from groundstation.algorithms.safety import (
     geofence_filter,
     separation_filter,
 )
+
+if TYPE_CHECKING:
+    from groundstation.scenario import Scenario
 
 # How fast a pair's circle widens to search for a lost target, or narrows once found (m/s).
 SEARCH_WIDEN_MPS = 0.25
@@ -306,3 +310,25 @@ class EncirclementPipeline:
         v_sp[~self.available | ~sane] = 0.0
         self._last_setpoint = v_sp
         return StepOutput(u, v_sp, forces, safety, breach)
+
+
+def build_pipeline(sc: Scenario, path_model: PathModel | None = None) -> EncirclementPipeline:
+    """The pipeline a scenario (mission) asks for, geofence included: the batch sim, the executive
+    and the fuzzers build it here. `path_model` None: the scenario's vehicle model; the
+    executive passes "velocity" (it sends velocity setpoints to the drivers, whatever the model).
+    """
+    if path_model is None:
+        path_model = "double_integrator" if sc.vehicle.model == "double_integrator" else "velocity"
+    return EncirclementPipeline(
+        len(sc.drones),
+        len(sc.targets),
+        sc.cbaa_params(),
+        sc.dtse_params(),
+        sc.encirclement_params(),
+        sc.vehicle_limits(),
+        sensing_radius_m=sc.sensing.r2_m,
+        path_model=path_model,
+        geofence=sc.geofence(),
+        fence_margin_m=sc.safety.fence_margin_m,
+        vehicle_response=sc.vehicle_response(),
+    )

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from groundstation.algorithms.dtse import RangeFrame
-from groundstation.pipeline import EncirclementPipeline
+from groundstation.clearance import Clearance
+from groundstation.pipeline import EncirclementPipeline, build_pipeline
 from groundstation.scenario import Scenario
 from groundstation.sensing import sense_ranges
 from sim_backend.world import (
@@ -25,26 +26,6 @@ from sim_backend.world import (
 # vehicles whose continuous motion is modelled. The paper's double integrator is a discrete-time
 # model (eq. 1): it is checked at its sample instants x^(k), as the paper's results are.
 SUBSTEPS = 8
-
-
-class _Clearance:
-    """Running minimum distances and collision events over (S, N, 3) path samples."""
-
-    def __init__(self, n: int) -> None:
-        self.iu = np.triu_indices(n, 1)
-        self.min_sep = float("inf")
-        self.min_clear = float("inf")
-        self.collisions = 0
-
-    def add(self, path: np.ndarray, obs_xy: np.ndarray, obs_r: np.ndarray, r_safe: float) -> None:
-        if len(self.iu[0]):
-            sep = np.linalg.norm(path[:, self.iu[0]] - path[:, self.iu[1]], axis=2)  # (S, pairs)
-            self.min_sep = min(self.min_sep, float(sep.min()))
-            self.collisions += int(np.any(sep < 2 * r_safe, axis=0).sum())
-        if len(obs_xy):
-            clear = np.linalg.norm(path[:, :, None, :2] - obs_xy[None, None], axis=3) - obs_r
-            self.min_clear = min(self.min_clear, float(clear.min()))
-            self.collisions += int(np.any(clear < r_safe, axis=0).sum())
 
 
 @dataclass
@@ -70,13 +51,13 @@ class SimResult:
     as_error_m: np.ndarray  # (K, M) ||(F x_i - s) + (F x_g - s)||, NaN without a pair
     nees: np.ndarray  # (K, M) e^T zeta^-1 e (4 dof), NaN before initialisation
     track_lost: np.ndarray  # (K, M) bool, the track was lost (its pair searching)
-    # Smallest drone-drone / drone-to-obstacle-surface distances and collision events, (pair,
-    # step) below 2 r~ plus (drone, obstacle, step) below r~: at the sample instants for the
-    # paper's discrete double integrator, along the paths for velocity vehicles.
+    # Smallest drone-drone / drone-to-obstacle-surface distances and collision events (the rule
+    # of groundstation.clearance): at the sample instants for the paper's discrete double
+    # integrator, along the paths for velocity vehicles.
     min_separation_m: float
     min_obstacle_clearance_m: float
     collisions: int
-    along_path: _Clearance  # the same, always along the paths (SUBSTEPS points a period)
+    along_path: Clearance  # the same, always along the paths (SUBSTEPS points a period)
     avoidance: Avoidance  # what did the avoiding: the separation filter and the pseudo-forces
     pairs: np.ndarray  # (M, 2)
     cbaa_rounds: int
@@ -92,20 +73,6 @@ class SimResult:
     @property
     def target_ids(self) -> list[str]:
         return [t.id for t in self.scenario.targets]
-
-
-def build_pipeline(sc: Scenario) -> EncirclementPipeline:
-    return EncirclementPipeline(
-        len(sc.drones),
-        len(sc.targets),
-        sc.cbaa_params(),
-        sc.dtse_params(),
-        sc.encirclement_params(),
-        sc.vehicle_limits(),
-        sensing_radius_m=sc.sensing.r2_m,
-        path_model="double_integrator" if sc.vehicle.model == "double_integrator" else "velocity",
-        vehicle_response=sc.vehicle_response(),
-    )
 
 
 def run_scenario(
@@ -139,7 +106,6 @@ def run_scenario(
     obs_xy = np.array([o.position for o in sc.obstacles], dtype=float).reshape(-1, 2)
     obs_r = np.array([o.radius for o in sc.obstacles], dtype=float)
     q = np.full(n, sc.sensing.range_variance)
-    r_safe = sc.controller.r_safe_m
     pipe = build_pipeline(sc) if pipeline is None else pipeline
 
     rec_pos = np.empty((steps, n, 3))
@@ -148,7 +114,7 @@ def run_scenario(
     rec_cov = np.full((steps, m, 4, 4), np.nan)
     rec_lost = np.zeros((steps, m), dtype=bool)
     discrete = sc.vehicle.model == "double_integrator"
-    sampled, along = _Clearance(n), _Clearance(n)
+    sampled, along = (Clearance(n, obs_xy, obs_r, sc.controller.r_safe_m) for _ in range(2))
     filter_steps = interaction_steps = repulsion_steps = capped_steps = 0
     filter_correction = 0.0
 
@@ -181,10 +147,10 @@ def run_scenario(
             lag = sc.simulated_vehicle()[0]
             path = velocity_lag_step(fleet, out.velocity_setpoint, dt, lag, SUBSTEPS)
         path = np.concatenate([rec_pos[k][None], path])
-        along.add(path, obs_xy, obs_r, r_safe)
+        along.add(path)
         # The paper's double integrator (eq. 1) is a discrete-time model: its own figures are
         # at the sample instants; velocity vehicles move continuously and are judged on paths.
-        sampled.add(path[[0, -1]] if discrete else path, obs_xy, obs_r, r_safe)
+        sampled.add(path[[0, -1]] if discrete else path)
         adjusted = out.safety.adjusted
         filter_steps += int(adjusted.sum())
         filter_correction += float(out.safety.correction_mps[adjusted].sum())

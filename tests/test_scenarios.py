@@ -113,16 +113,29 @@ def test_nan_position_and_too_few_drones_are_named():
 
 def test_double_integrator_paths_are_checked_between_samples():
     # Two drones swap places in one period: clear at both sample instants, they meet halfway.
-    from groundstation.sim import _Clearance
+    from groundstation.clearance import Clearance
 
     start = np.array([[-1.0, 0.0, 2.0], [1.0, 0.0, 2.0]])
     s = np.linspace(0.0, 1.0, 9)[:, None, None]
     path = start[None] * (1 - s) + start[::-1][None] * s  # (9, 2, 3)
-    sampled, along = _Clearance(2), _Clearance(2)
-    sampled.add(path[[0, -1]], np.zeros((0, 2)), np.zeros(0), 0.2)
-    along.add(path, np.zeros((0, 2)), np.zeros(0), 0.2)
+    sampled, along = (Clearance(2, np.zeros((0, 2)), np.zeros(0), 0.2) for _ in range(2))
+    sampled.add(path[[0, -1]])
+    along.add(path)
     assert (sampled.collisions, sampled.min_sep) == (0, 2.0)
     assert along.collisions == 1 and along.min_sep == pytest.approx(0.0)
+
+
+def test_one_collision_rule_per_period_3d_and_unknown_drones_skipped():
+    from groundstation.clearance import Clearance
+
+    c = Clearance(3, np.array([[0.0, 5.0]]), np.array([0.5]), 0.2)
+    p = np.array([[0.0, 0.0, 1.0], [0.3, 0.0, 1.0], [np.nan, np.nan, np.nan]])
+    c.add(np.stack([p, p]))  # the close pair in both samples of one period: one event
+    assert (c.collisions, c.min_sep) == (1, pytest.approx(0.3))
+    c.add(p + np.array([0.0, 0.0, 1.0]) * [[0], [1], [0]])  # 1 m above: 3-D, clear
+    assert c.collisions == 1
+    c.add(np.array([[0.0, 4.4, 1.0], [3.0, 0.0, 1.0], [np.nan, 0.0, 1.0]]))  # 0.1 m from a pillar
+    assert (c.collisions, c.min_clear) == (2, pytest.approx(0.1))
 
 
 def test_report_says_what_did_the_avoiding():

@@ -23,9 +23,10 @@ import numpy as np
 from groundstation import messages as m
 from groundstation.algorithms.cbaa import NO_TARGET
 from groundstation.algorithms.dtse import RangeFrame
+from groundstation.clearance import Clearance
 from groundstation.executive.failsafes import check_drones, still_down
 from groundstation.executive.metrics import RunRecord
-from groundstation.pipeline import EncirclementPipeline
+from groundstation.pipeline import build_pipeline
 from groundstation.scenario import Scenario
 
 RESEND_S = 1.0  # failsafe land / emergency re-sent this often until acknowledged
@@ -90,21 +91,11 @@ class ExecutiveCore:
         obs_xy = np.array([o.position for o in mission.obstacles], float).reshape(-1, 2)
         obs_r = np.array([o.radius for o in mission.obstacles], float)
         self.obs_xy, self.obs_r = obs_xy, obs_r
-        self.pipeline = EncirclementPipeline(
-            self.n,
-            self.m,
-            mission.cbaa_params(),
-            mission.dtse_params(),
-            mission.encirclement_params(),
-            mission.vehicle_limits(),
-            sensing_radius_m=mission.sensing.r2_m,
-            path_model="velocity",
-            geofence=mission.geofence(),
-            fence_margin_m=mission.safety.fence_margin_m,
-            vehicle_response=mission.vehicle_response(),
-        )
+        self.pipeline = build_pipeline(mission, path_model="velocity")
         self.inputs = _Inputs()
-        self.record = RunRecord(self.m, mission.controller.r_safe_m, obs_xy, obs_r)
+        self.record = RunRecord(
+            self.m, Clearance(self.n, obs_xy, obs_r, mission.controller.r_safe_m)
+        )
         self.phase = "connect" if auto else "idle"
         self.started_at = started_at
         self.phase_since = started_at

@@ -7,7 +7,6 @@ against the targets' mocap poses (truth, used for the figures only, never for co
 from __future__ import annotations
 
 import array
-import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,6 +14,7 @@ import numpy as np
 
 from groundstation import messages as m
 from groundstation.algorithms.health import NisMonitor, TargetHealth
+from groundstation.clearance import Clearance
 from groundstation.pipeline import EncirclementPipeline
 from groundstation.report import error_block
 
@@ -25,9 +25,7 @@ HOPS = ("source", "adapter", "bus_in", "executive", "bus_out", "driver")  # Late
 @dataclass
 class RunRecord:
     n_targets: int
-    r_safe_m: float
-    obstacle_xy: np.ndarray
-    obstacle_radius: np.ndarray
+    clearance: Clearance  # separation, obstacle clearance, collisions (at the tick instants)
     est_err: array.array = field(default_factory=lambda: array.array("d"))  # M per tick
     as_err: array.array = field(default_factory=lambda: array.array("d"))
     periods_s: array.array = field(default_factory=lambda: array.array("d"))
@@ -35,9 +33,6 @@ class RunRecord:
     latency_hops_ms: dict[str, array.array] = field(
         default_factory=lambda: {h: array.array("d") for h in HOPS}
     )
-    min_sep: float = float("inf")
-    min_clear: float = float("inf")
-    collisions: int = 0
     lost_s: np.ndarray = field(init=False)  # per target, time its pair spent searching
     alarm_s: np.ndarray = field(init=False)  # per target, time in NIS alarm
     nis_sum: float = 0.0
@@ -81,17 +76,7 @@ class RunRecord:
                 as_err[j] = np.linalg.norm((drone_pos[i, :2] - s) + (drone_pos[g, :2] - s))
         self.est_err.extend(err.tolist())
         self.as_err.extend(as_err.tolist())
-        live = np.all(np.isfinite(drone_pos), axis=1)
-        p = drone_pos[live, :2]
-        if len(p) > 1:
-            d = np.linalg.norm(p[:, None] - p[None], axis=2)
-            iu = _pairs(len(p))
-            self.min_sep = min(self.min_sep, float(d[iu].min()))
-            self.collisions += int((d[iu] < 2 * self.r_safe_m).sum())
-        if len(self.obstacle_xy) and len(p):
-            c = np.linalg.norm(p[:, None] - self.obstacle_xy[None], axis=2) - self.obstacle_radius
-            self.min_clear = min(self.min_clear, float(c.min()))
-            self.collisions += int((c < self.r_safe_m).sum())
+        self.clearance.add(drone_pos)
         return started
 
     def last_errors(self) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -151,9 +136,9 @@ class RunRecord:
                 "nis_per_dof_mean": self.nis_sum / self.nis_dof if self.nis_dof else None,
                 "nis_alarm_s": {t: float(s) for t, s in zip(target_ids, self.alarm_s, strict=True)},
             },
-            "min_separation_m": _finite(self.min_sep),
-            "min_obstacle_clearance_m": _finite(self.min_clear),
-            "collisions": self.collisions,
+            "min_separation_m": _finite(self.clearance.min_sep),
+            "min_obstacle_clearance_m": _finite(self.clearance.min_clear),
+            "collisions": self.clearance.collisions,
             "loop_rate_hz": float(1.0 / periods.mean()) if periods.size else 0.0,
             "loop_period_p99_ms": float(np.percentile(periods, 99) * 1e3) if periods.size else None,
             "latency_ms": {
@@ -169,11 +154,6 @@ class RunRecord:
                 for name, v in self.latency_hops_ms.items()
             },
         }
-
-
-@functools.lru_cache(maxsize=32)
-def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    return np.triu_indices(n, 1)
 
 
 def _finite(x: float) -> float | None:

@@ -16,10 +16,11 @@ import numpy as np
 from mcap.records import Channel, Message, Metadata
 
 from groundstation import messages as m
+from groundstation.clearance import Clearance
 from groundstation.recorder import logfile
 from groundstation.recorder.mcap_log import METADATA_NAME
 from groundstation.scenario import Scenario
-from groundstation.sim import Avoidance, SimResult, _Clearance
+from groundstation.sim import Avoidance, SimResult
 
 
 def _states(path: Path) -> tuple[Scenario, int, list[tuple[float, m.ExecutiveState]]]:
@@ -98,7 +99,7 @@ def result_from_recording(path: str | Path) -> SimResult:
         min_separation_m=float("nan"),
         min_obstacle_clearance_m=float("nan"),
         collisions=0,
-        along_path=_Clearance(n),
+        along_path=Clearance(n, np.zeros((0, 2)), np.zeros(0), sc.controller.r_safe_m),
         avoidance=Avoidance(0, float("nan"), 0, 0, 0),
         pairs=pairs,
         cbaa_rounds=states[-1][1].cbaa_rounds,

@@ -18,8 +18,8 @@ from drivers.tello.sdk import STATE_KEYS, parse_state_packet
 from groundstation import messages as m
 from groundstation.algorithms.dtse import RangeFrame
 from groundstation.errors import ConfigError
+from groundstation.pipeline import build_pipeline
 from groundstation.scenario import Scenario, load_scenario, parse_scenario
-from groundstation.sim import build_pipeline
 
 
 class ContractBroken(AssertionError):
