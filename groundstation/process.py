@@ -24,11 +24,21 @@ class AlreadyRunning(GroundStationError):
 
 
 def add_bus_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags every bus process takes: --mission, --set, --connect, --bus-mode, --fleet."""
     p.add_argument("--mission", required=True, help="mission .toml or built-in scenario name")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--connect", action="append", default=[], help="hub/router endpoint")
-    p.add_argument("--bus-mode", choices=["peer", "client"], help="default: the mission's")
-    p.add_argument("--fleet", help="key prefix (default: mission.fleet)")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override (repeatable)"
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh hub (peer) or router (client) endpoint, e.g. tcp/127.0.0.1:7447; "
+        "repeatable (default: the mission's [bus])",
+    )
+    p.add_argument("--bus-mode", choices=bus.MODES, help="default: the mission's bus.mode")
+    p.add_argument("--fleet", help="key prefix gs/<fleet>/ (default: mission.fleet)")
 
 
 def bus_config(args: argparse.Namespace, mission: Scenario) -> bus.BusConfig:

@@ -64,7 +64,7 @@ import zenoh
 from groundstation import bus, keys
 from groundstation import messages as m
 from groundstation.errors import ConfigError, GroundStationError
-from groundstation.process import bus_config, stop_on_signals
+from groundstation.process import add_bus_arguments, bus_config, stop_on_signals
 from groundstation.scenario import Scenario, load_scenario
 from sim_backend.camera import Scene, SceneMarker, SceneTarget, scene_colour
 from sim_backend.fake_tello import FakeTelloFleet
@@ -574,32 +574,12 @@ class SimBackend:
 # ---------------------------------------------------------------------------------------------
 
 
-def add_bus_arguments(ap: argparse.ArgumentParser) -> None:
-    """``--connect`` (repeatable) and ``--bus-mode``; defaults from the mission's [bus]."""
-    ap.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="Zenoh endpoint: the hub (peer mode) or router (client mode), e.g. "
-        "tcp/127.0.0.1:7447; repeatable (default: the mission's [bus])",
-    )
-    ap.add_argument(
-        "--bus-mode", choices=("peer", "client"), help="default: the mission's bus.mode"
-    )
-
-
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="python -m sim_backend.backend",
         description="Sim backend: fake Tellos over UDP, moving targets, simulated mocap on Zenoh.",
     )
-    ap.add_argument("--mission", required=True, help="mission TOML file or scenario name")
-    ap.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="override (repeatable)"
-    )
     add_bus_arguments(ap)
-    ap.add_argument("--fleet", help="key prefix gs/<fleet>/ (default: mission.fleet)")
     ap.add_argument("--seed", type=int, default=0, help="RNG seed of targets and fakes")
     ap.add_argument(
         "--base-octet", type=int, default=11, help="fake Tello i binds 127.0.0.(N+i):8889"

@@ -42,7 +42,7 @@ from drivers.mocap.sources import (
 from groundstation import bus, keys
 from groundstation import messages as m
 from groundstation.errors import ConfigError, GroundStationError
-from groundstation.process import bus_config, stop_on_signals
+from groundstation.process import add_bus_arguments, bus_config, stop_on_signals
 from groundstation.scenario import Scenario, load_scenario
 
 log = logging.getLogger("drivers.mocap")
@@ -55,19 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m drivers.mocap",
         description="Mocap range adapter: poses in, per-drone range scans out (Zenoh).",
     )
-    ap.add_argument("--mission", required=True, help="mission TOML file or scenario name")
-    ap.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="override (repeatable)"
-    )
-    ap.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="Zenoh hub (peer) or router (client) endpoint; repeatable (default: mission [bus])",
-    )
-    ap.add_argument("--bus-mode", choices=("peer", "client"), help="default: mission bus.mode")
-    ap.add_argument("--fleet", help="key prefix gs/<fleet>/ (default: mission.fleet)")
+    add_bus_arguments(ap)
     ap.add_argument("--seed", type=int, default=0, help="seed of the range noise")
     ap.add_argument(
         "--source",

@@ -15,13 +15,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import signal
 import sys
-import threading
 from collections.abc import Sequence
 
-from groundstation import bus, keys
+from groundstation import keys
 from groundstation.errors import ConfigError, GroundStationError
+from groundstation.process import add_bus_arguments, bus_config, stop_on_signals
 
 EXIT_USAGE = 2
 
@@ -32,22 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Operator web UI (viser): watches the mission on the Zenoh bus and sends "
         "operator commands to the executive.",
     )
-    p.add_argument("--mission", required=True, help="mission/scenario .toml or built-in name")
-    p.add_argument(
-        "--set",
-        action="append",
-        metavar="SECTION.KEY=VALUE",
-        help="override a mission parameter (as for the other processes), repeatable",
-    )
-    p.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        help="Zenoh endpoint of the hub (peer) or router (client), e.g. tcp/127.0.0.1:7447; "
-        "repeatable (default: from the mission's [bus] section)",
-    )
-    p.add_argument("--bus-mode", choices=bus.MODES, help="peer (default) or client")
-    p.add_argument("--fleet", help="fleet name (default: the mission's mission.fleet)")
+    add_bus_arguments(p)
     p.add_argument(
         "--host",
         default="127.0.0.1",
@@ -69,18 +53,12 @@ def config_from_args(args: argparse.Namespace):  # -> UiConfig
     from groundstation.ui.app import UiConfig
     from groundstation.ui.model import MissionInfo
 
-    sc = load_scenario(args.mission, list(args.set or []))
+    sc = load_scenario(args.mission, args.set)
     mission = MissionInfo.from_scenario(sc)
     if args.fleet is not None:
         keys.check_id(args.fleet, "--fleet")
         mission = dataclasses.replace(mission, fleet=args.fleet)
-    bus_cfg = bus.process_config(
-        args.bus_mode,
-        args.connect or [],
-        default_mode=sc.bus.mode,
-        default_connect=sc.bus.connect,
-        hub_port=sc.bus.hub_port,
-    )
+    bus_cfg = bus_config(args, sc)
     if not 0 <= args.port <= 65535:
         raise ConfigError("--port", f"{args.port} is not in 0-65535")
     if not 0.5 <= args.rate <= 60:
@@ -118,13 +96,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             + " (no authentication yet)",
             file=sys.stderr,
         )
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_on_signals()
     app = UiApp(cfg)
     try:
         serve_until(app, stop, _ready)
