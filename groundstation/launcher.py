@@ -4,8 +4,9 @@ The launcher opens the Zenoh hub, a router on 127.0.0.1 that authenticates every
 fresh random credentials each run, one identity per role, see groundstation/identities.py) and
 applies the ACL of groundstation/acl.py; each process joins it as a client with its own identity
 in its environment. It starts each process in its own session (so Ctrl-C reaches only the
-launcher) with a parent-death signal (so none outlives it), waits for each to say it is ready,
-and on Ctrl-C, SIGTERM or SIGHUP (a lost terminal) or the end of a headless run lands every drone
+launcher) with a parent-death signal (so none outlives it), waits for each to be up (its
+liveliness token on the hub; the guardian, off the bus: its heartbeat socket bound), and on
+Ctrl-C, SIGTERM or SIGHUP (a lost terminal) or the end of a headless run lands every drone
 first, then stops the processes in reverse order. The one exception to the parent-death signal
 is the Tello guardian (drivers/tello/guardian.py), started before the driver: it must outlive a
 killed launcher; it does not use the bus and gets no bus identity.
@@ -90,9 +91,11 @@ class Child:
     argv: list[str]
     log_path: Path
     proc: subprocess.Popen | None = None
-    ready: threading.Event = field(default_factory=threading.Event)
-    ready_line: str = ""
+    ready: threading.Event = field(default_factory=threading.Event)  # set once it is up
+    token: str | None = None  # the process name of its liveliness token (it is up once alive)
+    ready_path: Path | None = None  # off the bus: it is up once this path exists
     die_with_parent: bool = True  # False only for the guardian
+    pump: threading.Thread | None = None  # copies its output to log_path
     env: dict[str, str] | None = None  # its environment (its own bus identity, if any)
 
     def start(self) -> None:
@@ -108,7 +111,8 @@ class Child:
             env=self.env,
             preexec_fn=_die_with_parent if self.die_with_parent else None,
         )
-        threading.Thread(target=self._pump, name=f"log:{self.name}", daemon=True).start()
+        self.pump = threading.Thread(target=self._pump, name=f"log:{self.name}", daemon=True)
+        self.pump.start()
 
     def _pump(self) -> None:
         assert self.proc is not None and self.proc.stdout is not None
@@ -116,12 +120,15 @@ class Child:
             for line in self.proc.stdout:
                 log.write(line)
                 log.flush()
-                if not self.ready.is_set() and " ready" in line:
-                    self.ready_line = line.strip()
-                    self.ready.set()
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
+
+    def log_tail(self, chars: int = 2000) -> str:
+        """The end of its log (all its output, once it has exited)."""
+        if not self.alive() and self.pump is not None:
+            self.pump.join(1.0)
+        return self.log_path.read_text()[-chars:] if self.log_path.exists() else ""
 
     def stop(self) -> None:
         if not self.alive():
@@ -202,11 +209,20 @@ class LiveSystem:
             out += ["--set", item]
         return [*out, "--bus-mode", "client", "--connect", f"tcp/127.0.0.1:{self.opts.hub_port}"]
 
-    def _child(self, name: str, module: str, *extra: str, role: str | None = "viewer") -> Child:
-        """A child process joining the hub with `role`'s identity (None: no bus credentials)."""
+    def _child(
+        self,
+        name: str,
+        module: str,
+        *extra: str,
+        role: str | None = "viewer",
+        token: str | None = None,
+    ) -> Child:
+        """A child process joining the hub with `role`'s identity (None: no bus credentials),
+        up once its liveliness token `alive/<token>` (default: its name) is."""
         argv = [sys.executable, "-m", module, *self._common(), *extra]
         env = child_env(os.environ, None if role is None else self.identities[role])
-        return Child(name, argv, self.opts.log_dir / f"{name}.log", env=env)
+        token = None if role is None else token or name
+        return Child(name, argv, self.opts.log_dir / f"{name}.log", env=env, token=token)
 
     def plan(self) -> list[Child]:
         o = self.opts
@@ -238,6 +254,7 @@ class LiveSystem:
             guardian += ["--loopback-base", str(o.base_octet)]
         g = self._child("guardian", "drivers.tello.guardian", *guardian, role=None)
         g.log_path, g.die_with_parent = o.log_dir / "guardian.out", False
+        g.ready_path = Path(self.heartbeat_path)
         kids.append(g)
         kids.append(
             self._child(
@@ -274,6 +291,7 @@ class LiveSystem:
                     "--out",
                     out,
                     role="executive",
+                    token="executive",  # it holds the fleet's executive token while it flies
                 )
             )
         else:
@@ -362,8 +380,7 @@ class LiveSystem:
                     return 1
                 for child in self.plan():
                     self.children.append(child)
-                    child.start()
-                    if not self._wait_ready(child, interrupted):
+                    if not self._start_and_wait(child, interrupted):
                         return 1
                 ui = next((c for c in self.children if c.name == "ui"), None)
                 if ui is not None:
@@ -380,19 +397,47 @@ class LiveSystem:
                 with contextlib.suppress(OSError):
                     os.rmdir(Path(self.heartbeat_path).parent)
 
+    def _start_and_wait(self, child: Child, interrupted: threading.Event) -> bool:
+        """Start `child` and wait until it is up: its liveliness token on the hub (the guardian,
+        off the bus: its heartbeat socket bound). False, with one error naming the process and
+        its log's tail, if it (or one started before it) exits first or READY_TIMEOUT_S passes."""
+        watch = None
+        if child.token is not None:
+            key = keys.alive(self.fleet, child.token)
+            watch = bus.watch_alive(
+                self.session, key, lambda _k, up: child.ready.set() if up else None
+            )
+        try:
+            child.start()
+            return self._wait_ready(child, interrupted)
+        finally:
+            if watch is not None:
+                watch.close()
+
     def _wait_ready(self, child: Child, interrupted: threading.Event) -> bool:
         deadline = time.monotonic() + READY_TIMEOUT_S
-        while time.monotonic() < deadline and not interrupted.is_set():
-            if child.ready.wait(0.1):
+        culprit, why = child, f"not up within {READY_TIMEOUT_S:g} s"
+        while not interrupted.is_set():
+            if child.ready.wait(0.1) or (child.ready_path and child.ready_path.exists()):
                 return True
-            if not child.alive():
+            dead = next((c for c in self.children if not c.alive()), None)
+            if dead is not None:
+                culprit, why = dead, f"exited (status {dead.proc.returncode}) while starting"
                 break
-        tail = child.log_path.read_text()[-2000:] if child.log_path.exists() else ""
-        hint = " (--no-record flies without a recording)" if child.name == "recorder" else ""
-        _say(
-            f"groundstation: error: {child.name} did not start{hint}; its log ends:\n{tail}",
-            err=True,
-        )
+            if time.monotonic() > deadline:
+                break
+        else:
+            why = "interrupted while starting"
+        if culprit is child and why.startswith("not up"):
+            what = (
+                f"liveliness token {keys.alive(self.fleet, child.token)}"
+                if child.token is not None
+                else f"{child.ready_path}"
+            )
+            why += f" (no {what})"
+        tail = culprit.log_tail()
+        hint = " (--no-record flies without a recording)" if culprit.name == "recorder" else ""
+        _say(f"groundstation: error: {culprit.name} {why}{hint}; its log ends:\n{tail}", err=True)
         return False
 
     def _supervise(self, interrupted: threading.Event) -> int:

@@ -57,12 +57,8 @@ GROUND_S = 5.0  # -> on the ground (the watchdog lands at 1.5 s; ~2.3 s down fro
 
 
 def wait_ready(child: Child, timeout_s: float = READY_S) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and child.alive():
-        if child.ready.wait(0.1):
-            return
-    tail = child.log_path.read_text()[-2000:] if child.log_path.exists() else ""
-    raise AssertionError(f"{child.name} did not start:\n{tail}")
+    """Its ready line (this test holds no session on the router to watch liveliness)."""
+    wait_log(child, " ready", timeout_s)
 
 
 def wait_log(child: Child, text: str, timeout_s: float) -> None:

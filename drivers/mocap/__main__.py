@@ -211,12 +211,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     adapter = RangeAdapter(config, args.seed)
     try:
         with bus.open_session(cfg) as session:
-            token = bus.declare_alive(session, keys.alive(fleet, PROCESS_NAME))
+            token = None
             system = sc.mocap.system if args.source == "mission" else args.source
             source = make_source(sc, session, fleet, system)
             proc = AdapterProcess(sc, session, source, adapter, fleet=fleet, rate_hz=rate)
             try:
                 with source:
+                    # Up: the launcher waits for this token (the source opened).
+                    token = bus.declare_alive(session, keys.alive(fleet, PROCESS_NAME))
                     print(
                         f"mocap ready: source {system}, {len(sc.drones)} drones, "
                         f"{len(sc.targets)} targets, fleet {fleet}, up to {rate:g} Hz",
@@ -228,8 +230,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 proc.close()
                 if args.status_every > 0:
                     proc.log_status()
-                with contextlib.suppress(Exception):
-                    token.undeclare()
+                if token is not None:
+                    with contextlib.suppress(Exception):
+                        token.undeclare()
     except ConfigError as exc:
         print(f"mocap: error: {exc}", file=sys.stderr)
         return 2

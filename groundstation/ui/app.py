@@ -216,7 +216,6 @@ class UiApp:
             sub(s, keys.all_video(fleet), m.VideoFrame, self._on_video, st.stats),
         ]
         self._watch = bus.watch_alive(s, keys.alive(fleet, "executive"), st.on_alive)
-        self._token = bus.declare_alive(s, keys.alive(fleet, PROCESS_NAME))
 
         port = cfg.port or _free_tcp_port(cfg.host)  # the origin check needs the port up front
         restrict_websocket_origins(allowed_origins(cfg.host, port))
@@ -245,6 +244,7 @@ class UiApp:
             server.on_client_disconnect(self._on_disconnect)
         self._thread = threading.Thread(target=self._render_loop, name="ui-render", daemon=True)
         self._thread.start()
+        self._token = bus.declare_alive(s, keys.alive(fleet, PROCESS_NAME))  # serving: up
         self.url = url_of(cfg.host, server.get_port())
         return self.url
 
