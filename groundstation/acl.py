@@ -12,7 +12,7 @@ role                  may send, besides subscribing and watching liveliness (eve
                       serves operator commands; token ``alive/executive``
 ``driver``            telemetry, video frames; serves drone commands; tokens
                       ``alive/tello_driver``, ``alive/tello_video``, ``alive/drone/<id>``
-``mocap``             the per-frame ``sensing``, poses and range scans; token ``alive/mocap``
+``mocap``             the per-frame ``sensing`` and poses; token ``alive/mocap``
 ``sim``               ``sim/mocap`` and ``sim/truth``; serves ``sim/fault``; token
                       ``alive/sim_backend``
 ``operator``          operator commands (query); token ``alive/ui``
@@ -89,7 +89,7 @@ def _grants(fleet: str) -> dict[str, list[tuple[tuple[str, ...], list[str]]]]:
             ),
         ],
         "mocap": [
-            (("put",), [f"{f}/sensing", f"{f}/mocap/*/pose", f"{f}/range/*"]),
+            (("put",), [f"{f}/sensing", f"{f}/mocap/*/pose"]),
             (("liveliness_token",), [f"{f}/alive/mocap"]),
         ],
         "sim": [

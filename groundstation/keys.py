@@ -12,7 +12,6 @@ key                                        payload            pattern
 ``gs/<fleet>/drone/<id>/setpoint``         VelocitySetpoint   pub/sub, executive → driver
 ``gs/<fleet>/drone/<id>/command``          DroneCommand       **query**; reply CommandAck
 ``gs/<fleet>/mocap/<body>/pose``           Pose               pub/sub, mocap driver → all
-``gs/<fleet>/range/<drone>``               RangeScan          pub/sub, one drone's view (unused)
 ``gs/<fleet>/sensing``                     SensingFrame       pub/sub, range adapter → executive
 ``gs/<fleet>/exec/state``                  ExecutiveState     pub/sub, executive → UI
 ``gs/<fleet>/exec/tick``                   ExecutiveTick      pub/sub, executive → recorder
@@ -47,7 +46,6 @@ __all__ = [
     "all_alive_processes",
     "all_commands",
     "all_poses",
-    "all_ranges",
     "all_setpoints",
     "all_telemetry",
     "all_video",
@@ -59,7 +57,6 @@ __all__ = [
     "id_from_key",
     "operator_command",
     "pose",
-    "range_scan",
     "sensing",
     "setpoint",
     "sim_fault",
@@ -115,11 +112,6 @@ def command(fleet: str, drone: str) -> str:
 def pose(fleet: str, body: str) -> str:
     """``gs/<fleet>/mocap/<body>/pose`` (Pose)."""
     return f"{_root(fleet)}/mocap/{check_id(body, 'body')}/pose"
-
-
-def range_scan(fleet: str, drone: str) -> str:
-    """``gs/<fleet>/range/<drone>`` (RangeScan)."""
-    return f"{_root(fleet)}/range/{check_id(drone, 'drone')}"
 
 
 def sensing(fleet: str) -> str:
@@ -211,11 +203,6 @@ def all_poses(fleet: str) -> str:
     return f"{_root(fleet)}/mocap/*/pose"
 
 
-def all_ranges(fleet: str) -> str:
-    """``gs/<fleet>/range/*``."""
-    return f"{_root(fleet)}/range/*"
-
-
 def all_alive(fleet: str) -> str:
     """``gs/<fleet>/alive/**``: processes and drones."""
     return f"{_root(fleet)}/alive/**"
@@ -242,8 +229,8 @@ def everything(fleet: str) -> str:
 def id_from_key(fleet: str, key: str) -> str | None:
     """The drone, body or process id in a concrete key of `fleet`, or None if it is not one.
 
-    ``gs/f/drone/d1/telemetry`` → ``d1``; ``gs/f/mocap/b/pose`` → ``b``; ``gs/f/range/d1`` →
-    ``d1``; ``gs/f/alive/executive`` → ``executive``; ``gs/f/alive/drone/d1`` → ``d1``.
+    ``gs/f/drone/d1/telemetry`` → ``d1``; ``gs/f/mocap/b/pose`` → ``b``;
+    ``gs/f/alive/executive`` → ``executive``; ``gs/f/alive/drone/d1`` → ``d1``.
     """
     parts = str(key).split("/")
     if len(parts) < 4 or parts[0] != PREFIX or parts[1] != fleet:
@@ -253,8 +240,6 @@ def id_from_key(fleet: str, key: str) -> str | None:
     if rest[0] == "drone" and len(rest) == 3 and rest[2] in ("telemetry", "setpoint", "command"):
         candidate = rest[1]
     elif rest[0] == "mocap" and len(rest) == 3 and rest[2] == "pose":
-        candidate = rest[1]
-    elif rest[0] == "range" and len(rest) == 2:
         candidate = rest[1]
     elif rest[0] == "alive" and len(rest) == 2:
         candidate = rest[1]

@@ -76,7 +76,6 @@ __all__ = [
     "OperatorCommand",
     "Pose",
     "Quaternion",
-    "RangeScan",
     "SensedDrone",
     "SensedPose",
     "SensingFrame",
@@ -492,21 +491,6 @@ class Pose(Message, frozen=True, kw_only=True, tag="pose"):
     """Mocap frame time, s since the Unix epoch (0 if unknown)."""
 
 
-class RangeScan(Message, frozen=True, kw_only=True, tag="range_scan"):
-    """What one drone senses in one sample period (paper Sec. II-B), alone. The range adapter
-    publishes the whole frame instead (:class:`SensingFrame`); nothing publishes this now."""
-
-    drone: Id
-    position: Vec3
-    """The drone's own position, world ENU m."""
-    ranges: Annotated[list[TargetRange], msgspec.Meta(max_length=MAX_LIST)] = []
-    """One entry per target within the sensing radius r2."""
-    obstacles: Annotated[list[Obstacle], msgspec.Meta(max_length=MAX_LIST)] = []
-    """Obstacles within the sensing radius."""
-    source_stamp: NonNeg
-    """Mocap frame time the scan was computed from, s since the Unix epoch."""
-
-
 class SensedPose(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
     """A rigid body's pose in a SensingFrame (the body fields of :class:`Pose`), world ENU.
     Fields at their default are left out on the wire (a frame is sent at the mocap rate)."""
@@ -782,7 +766,6 @@ ANY_MESSAGE_TYPES: Final = (
     DroneCommand,
     CommandAck,
     Pose,
-    RangeScan,
     ExecutiveState,
     OperatorCommand,
     OperatorAck,
@@ -801,7 +784,6 @@ AnyMessage = (
     | DroneCommand
     | CommandAck
     | Pose
-    | RangeScan
     | ExecutiveState
     | OperatorCommand
     | OperatorAck

@@ -88,7 +88,7 @@ def test_key_map() -> None:
     assert keys.setpoint(f, "d1") == "gs/fleet_1/drone/d1/setpoint"
     assert keys.command(f, "d1") == "gs/fleet_1/drone/d1/command"
     assert keys.pose(f, "ugv.1") == "gs/fleet_1/mocap/ugv.1/pose"
-    assert keys.range_scan(f, "d1") == "gs/fleet_1/range/d1"
+    assert keys.sensing(f) == "gs/fleet_1/sensing"
     assert keys.exec_state(f) == "gs/fleet_1/exec/state"
     assert keys.operator_command(f) == "gs/fleet_1/operator/command"
     assert keys.alive(f, "executive") == "gs/fleet_1/alive/executive"
@@ -102,7 +102,6 @@ def test_keys_are_valid_and_wildcards_match() -> None:
         (keys.all_setpoints(f), keys.setpoint(f, "d1")),
         (keys.all_commands(f), keys.command(f, "d1")),
         (keys.all_poses(f), keys.pose(f, "b")),
-        (keys.all_ranges(f), keys.range_scan(f, "d1")),
         (keys.all_alive(f), keys.alive(f, "ui")),
         (keys.all_alive(f), keys.alive_drone(f, "d1")),
         (keys.all_alive_processes(f), keys.alive(f, "ui")),
@@ -134,7 +133,7 @@ def test_id_from_key() -> None:
     assert keys.id_from_key(f, keys.telemetry(f, "d7")) == "d7"
     assert keys.id_from_key(f, keys.command(f, "d7")) == "d7"
     assert keys.id_from_key(f, keys.pose(f, "ugv")) == "ugv"
-    assert keys.id_from_key(f, keys.range_scan(f, "d2")) == "d2"
+    assert keys.id_from_key(f, "gs/f/range/d2") is None  # no such key now
     assert keys.id_from_key(f, keys.alive(f, "ui")) == "ui"
     assert keys.id_from_key(f, keys.alive_drone(f, "d3")) == "d3"
     assert keys.id_from_key(f, keys.exec_state(f)) is None
@@ -567,15 +566,15 @@ def test_router_two_clients() -> None:
         cfg = bus.BusConfig.client([router.endpoint])
         with bus.open_session(cfg) as a, bus.open_session(cfg) as b:
             got: queue.Queue = queue.Queue()
-            bus.subscribe(b, keys.all_ranges(FLEET), m.RangeScan, got.put)
-            pub = bus.Publisher(a, keys.range_scan(FLEET, "d1"), m.RangeScan, src="adapter")
+            bus.subscribe(b, keys.sensing(FLEET), m.SensingFrame, got.put)
+            pub = bus.Publisher(a, keys.sensing(FLEET), m.SensingFrame, src="adapter")
             assert pub.wait_for_subscribers(WAIT)
-            scan = m.RangeScan(
+            drone = m.SensedDrone(
                 drone="d1",
                 position=m.Vec3(x=0.0, y=0.0, z=1.0),
                 ranges=[m.TargetRange(target="t1", samples=[3.0, 3.1], q=0.01)],
-                source_stamp=time.time(),
             )
+            scan = m.SensingFrame(frame=0, source_stamp=time.time(), drones=[drone])
             for _ in range(10):
                 pub.put(scan)
             assert [got.get(timeout=WAIT).seq for _ in range(10)] == list(range(10))

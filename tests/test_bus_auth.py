@@ -28,7 +28,7 @@ PUT_KEYS = {
     "exec_state": keys.exec_state(FLEET),
     "telemetry": keys.telemetry(FLEET, "tello1"),
     "pose": keys.pose(FLEET, "ugv1"),
-    "range": keys.range_scan(FLEET, "tello1"),
+    "sensing": keys.sensing(FLEET),
     "sim_mocap": keys.sim_mocap(FLEET),
     "sim_truth": keys.sim_truth(FLEET),
     "operator_command": keys.operator_command(FLEET),
@@ -37,7 +37,7 @@ PUT_KEYS = {
 MAY_PUT = {
     "executive": {"setpoint", "exec_state"},
     "driver": {"telemetry"},
-    "mocap": {"pose", "range"},
+    "mocap": {"pose", "sensing"},
     "sim": {"sim_mocap", "sim_truth"},
 }
 QUERIES = {  # key -> (serving role, the only role whose query is answered)

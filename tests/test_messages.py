@@ -59,16 +59,6 @@ def samples() -> list[m.Message]:
             occluded=False,
             source_stamp=STAMP - 0.01,
         ),
-        m.RangeScan(
-            drone="d1",
-            position=_vec(),
-            ranges=[
-                m.TargetRange(target="t1", samples=[5.0, 5.1, 4.9], q=0.01),
-                m.TargetRange(target="t2", samples=[8.0] * m.MAX_RANGE_SAMPLES, q=0.04),
-            ],
-            obstacles=[m.Obstacle(id="o1", position=_vec(2.0, 2.0, 0.0), radius=0.3)],
-            source_stamp=STAMP - 0.02,
-        ),
         m.ExecutiveState(
             phase="encircle",
             assignment={"t1": ["d1", "d2"], "t2": ["d3", "d4"]},
@@ -258,11 +248,16 @@ def test_encode_refuses_nonfinite(bad: float) -> None:
     with pytest.raises(m.InvalidMessage) as exc:
         m.encode(_stamp(sp))
     assert exc.value.reason == m.REJECT_NONFINITE
-    nested = m.RangeScan(
-        drone="d1",
-        position=_vec(),
-        ranges=[m.TargetRange(target="t", samples=[1.0, bad], q=0.1)],
+    nested = m.SensingFrame(
+        frame=0,
         source_stamp=1.0,
+        drones=[
+            m.SensedDrone(
+                drone="d1",
+                position=_vec(),
+                ranges=[m.TargetRange(target="t", samples=[1.0, bad], q=0.1)],
+            )
+        ],
     )
     with pytest.raises(m.InvalidMessage) as exc:
         m.encode(_stamp(nested))
@@ -307,9 +302,8 @@ def test_nonfinite_numbers_rejected(literal: str) -> None:
 
 
 def test_nonfinite_in_range_samples_rejected() -> None:
-    d = _valid_dict(samples()[5])
-    text = _dumps(d).decode().replace("5.1", "1e400").encode()
-    assert _reason(text, m.RangeScan) == m.REJECT_NONFINITE
+    text = _dumps(_frame_dict()).decode().replace("5.1", "1e400").encode()
+    assert _reason(text, m.SensingFrame) == m.REJECT_NONFINITE
 
 
 def test_oversize_rejected_before_parsing() -> None:
@@ -360,27 +354,27 @@ def test_unknown_fields_are_ignored() -> None:
 
 
 def test_size_bounds() -> None:
-    scan = _valid_dict(samples()[5])
-    scan["ranges"][0]["samples"] = [1.0] * (m.MAX_RANGE_SAMPLES + 1)
-    assert _reason(_dumps(scan), m.RangeScan) == m.REJECT_TOO_LARGE
-    scan = _valid_dict(samples()[5])
-    scan["obstacles"] = scan["obstacles"] * (m.MAX_LIST + 1)
-    assert _reason(_dumps(scan), m.RangeScan) == m.REJECT_TOO_LARGE
-    scan = _valid_dict(samples()[5])
-    scan["ranges"][0]["samples"] = []
-    assert _reason(_dumps(scan), m.RangeScan) == m.REJECT_SCHEMA
+    frame = _frame_dict()
+    frame["drones"][0]["ranges"][0]["samples"] = [1.0] * (m.MAX_RANGE_SAMPLES + 1)
+    assert _reason(_dumps(frame), m.SensingFrame) == m.REJECT_TOO_LARGE
+    frame = _frame_dict()
+    frame["obstacles"] = frame["obstacles"] * (m.MAX_LIST + 1)
+    assert _reason(_dumps(frame), m.SensingFrame) == m.REJECT_TOO_LARGE
+    frame = _frame_dict()
+    frame["drones"][0]["ranges"][0]["samples"] = []
+    assert _reason(_dumps(frame), m.SensingFrame) == m.REJECT_SCHEMA
 
-    state = _valid_dict(samples()[6])
+    state = _valid_dict(samples()[5])
     state["warnings"] = ["w"] * (m.MAX_WARNINGS + 1)
     assert _reason(_dumps(state), m.ExecutiveState) == m.REJECT_TOO_LARGE
-    state = _valid_dict(samples()[6])
+    state = _valid_dict(samples()[5])
     state["warnings"] = ["w" * (m.MAX_TEXT + 1)]
     assert _reason(_dumps(state), m.ExecutiveState) == m.REJECT_TOO_LARGE
-    state = _valid_dict(samples()[6])
+    state = _valid_dict(samples()[5])
     state["estimates"][0]["cov"] = [0.0] * 15
     assert _reason(_dumps(state), m.ExecutiveState) == m.REJECT_SCHEMA
     # 129 targets x 2 drones = 258 drones > 256, although each dict/list is within bounds.
-    state = _valid_dict(samples()[6])
+    state = _valid_dict(samples()[5])
     state["assignment"] = {f"t{i}": [f"d{2 * i}", f"d{2 * i + 1}"] for i in range(129)}
     assert _reason(_dumps(state), m.ExecutiveState) == m.REJECT_TOO_LARGE
     state["assignment"] = {"t/1": ["d1"]}
@@ -562,7 +556,7 @@ def _frame_dict() -> dict:
         (lambda d: d.pop("source_stamp"), m.REJECT_SCHEMA),
         (lambda d: d.update(source_stamp=-1.0), m.REJECT_RANGE),
         (lambda d: d.update(frame=-1), m.REJECT_RANGE),
-        (lambda d: d.update(type="range_scan"), m.REJECT_WRONG_TYPE),
+        (lambda d: d.update(type="pose"), m.REJECT_WRONG_TYPE),
         (lambda d: d.update(v=2), m.REJECT_VERSION),
     ],
 )

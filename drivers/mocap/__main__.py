@@ -6,7 +6,7 @@ overrides it, e.g. ``--source sim`` for the dry run of a hardware mission, ``--s
 libmotioncapture's mock system holding the mission's start poses), runs them through
 :class:`~drivers.mocap.adapter.RangeAdapter` and publishes, per frame, first the
 SensingFrame on ``keys.sensing(fleet)`` (the executive's and the Tello driver's input), then a
-Pose per body on ``keys.pose(fleet, body)`` (for the UI and tools). No per-drone RangeScans: the
+Pose per body on ``keys.pose(fleet, body)`` (for the UI and tools). No per-drone range messages: the
 frame holds them, and 20 more messages a frame cost the adapter about 0.75 ms of CPU.
 
 Rate: ``--rate-hz`` (default ``mission.mocap_rate_hz``) caps the publish rate without adding
