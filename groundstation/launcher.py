@@ -420,7 +420,10 @@ class LiveSystem:
         while not interrupted.is_set():
             if child.ready.wait(0.1) or (child.ready_path and child.ready_path.exists()):
                 return True
-            dead = next((c for c in self.children if not c.alive()), None)
+            dead = next(  # the recorder is off the flight path: only its own start counts
+                (c for c in self.children if not c.alive() and c.name != "recorder"),
+                None if child.alive() else child,
+            )
             if dead is not None:
                 culprit, why = dead, f"exited (status {dead.proc.returncode}) while starting"
                 break

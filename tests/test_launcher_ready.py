@@ -85,3 +85,14 @@ def test_a_child_that_exits_is_named_with_its_status(system, tmp_path, capsys):
     assert not live._start_and_wait(child, threading.Event())
     err = capsys.readouterr().err
     assert "crash exited (status 3) while starting; its log ends:\nboom" in err
+
+
+def test_an_exited_recorder_does_not_stop_the_launch(system, tmp_path):
+    live, hub = system
+    recorder = _child(tmp_path, "recorder", "raise SystemExit(1)", None, hub)
+    recorder.start()
+    recorder.proc.wait(10)
+    live.children.append(recorder)
+    child = _child(tmp_path, "worker", TOKEN_AFTER_A_LINE, "worker", hub)
+    live.children.append(child)
+    assert live._start_and_wait(child, threading.Event())  # a warning later, not a stop
