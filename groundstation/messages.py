@@ -76,7 +76,6 @@ __all__ = [
     "OperatorCommand",
     "Pose",
     "Quaternion",
-    "RangeScan",
     "ReplayControl",
     "ReplayStatus",
     "SensedDrone",
@@ -494,21 +493,6 @@ class Pose(Message, frozen=True, kw_only=True, tag="pose"):
     """Mocap frame time, s since the Unix epoch (0 if unknown)."""
 
 
-class RangeScan(Message, frozen=True, kw_only=True, tag="range_scan"):
-    """What one drone senses in one sample period (paper Sec. II-B), alone. The range adapter
-    publishes the whole frame instead (:class:`SensingFrame`); nothing publishes this now."""
-
-    drone: Id
-    position: Vec3
-    """The drone's own position, world ENU m."""
-    ranges: Annotated[list[TargetRange], msgspec.Meta(max_length=MAX_LIST)] = []
-    """One entry per target within the sensing radius r2."""
-    obstacles: Annotated[list[Obstacle], msgspec.Meta(max_length=MAX_LIST)] = []
-    """Obstacles within the sensing radius."""
-    source_stamp: NonNeg
-    """Mocap frame time the scan was computed from, s since the Unix epoch."""
-
-
 class SensedPose(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
     """A rigid body's pose in a SensingFrame (the body fields of :class:`Pose`), world ENU.
     Fields at their default are left out on the wire (a frame is sent at the mocap rate)."""
@@ -820,7 +804,6 @@ ANY_MESSAGE_TYPES: Final = (
     DroneCommand,
     CommandAck,
     Pose,
-    RangeScan,
     ExecutiveState,
     OperatorCommand,
     OperatorAck,
@@ -841,7 +824,6 @@ AnyMessage = (
     | DroneCommand
     | CommandAck
     | Pose
-    | RangeScan
     | ExecutiveState
     | OperatorCommand
     | OperatorAck
@@ -1192,3 +1174,50 @@ def decode_any(data: object, stats: DecodeStats | None = None) -> Message | None
     Rejections are counted under the type name ``"any"``.
     """
     return _decode_as(data, AnyMessage, "any", stats)
+
+
+# ---------------------------------------------------------------------------------------------
+# Fault injection (the sim backend's ``sim/fault`` queryable; dry runs and tests only)
+# ---------------------------------------------------------------------------------------------
+
+FaultAction = Literal[
+    "mute",
+    "unmute",
+    "reply_delay",
+    "reply_error",
+    "loss",
+    "jitter",
+    "battery",
+    "garbage_state",
+    "mocap_dropout",
+    "clear",
+]
+"""What a fault does; ``sim_backend/backend.py`` documents each action and its ``value``."""
+
+FAULT_ACTIONS: Final = FaultAction.__args__
+
+
+class FaultRequest(Message, frozen=True, kw_only=True, tag="fault_request"):
+    """One fault to inject into the sim backend's world."""
+
+    action: FaultAction
+    drone: Id | None = None
+    """Drone id (for mocap_dropout also a target id); None: every drone."""
+    value: float | None = None
+    """The action's parameter: s, %, probability or count, by action."""
+
+
+class FaultReply(Message, frozen=True, kw_only=True, tag="fault_reply"):
+    """The sim backend's answer to a FaultRequest."""
+
+    ok: bool
+    action: Annotated[str, msgspec.Meta(max_length=MAX_TEXT)] = ""
+    drones: Annotated[list[Id], msgspec.Meta(max_length=MAX_LIST)] = []
+    """Ids the fault was applied to (drones, or bodies' owners for mocap_dropout)."""
+    error: Annotated[str, msgspec.Meta(max_length=MAX_TEXT)] = ""
+    """Empty when ok; else why nothing was changed."""
+
+
+ANY_MESSAGE_TYPES = (*ANY_MESSAGE_TYPES, FaultRequest, FaultReply)  # type: ignore[misc]
+AnyMessage = AnyMessage | FaultRequest | FaultReply  # type: ignore[misc]
+__all__ += ["FAULT_ACTIONS", "FaultAction", "FaultReply", "FaultRequest"]

@@ -28,19 +28,18 @@ PUT_KEYS = {
     "exec_state": keys.exec_state(FLEET),
     "telemetry": keys.telemetry(FLEET, "tello1"),
     "pose": keys.pose(FLEET, "ugv1"),
-    "range": keys.range_scan(FLEET, "tello1"),
+    "sensing": keys.sensing(FLEET),
     "sim_mocap": keys.sim_mocap(FLEET),
     "sim_truth": keys.sim_truth(FLEET),
     "operator_command": keys.operator_command(FLEET),
     "command": keys.command(FLEET, "tello1"),
-    "sensing": keys.sensing(FLEET),
     "replay_control": keys.replay_control(FLEET),
     "replay_status": keys.replay_status(FLEET),
 }
 MAY_PUT = {
     "executive": {"setpoint", "exec_state"},
     "driver": {"telemetry"},
-    "mocap": {"pose", "range", "sensing"},
+    "mocap": {"pose", "sensing"},
     "sim": {"sim_mocap", "sim_truth"},
     # A replay: only the state the UI shows (never setpoints, commands or the executive's inputs).
     "replay": {"exec_state", "telemetry", "pose", "sim_truth", "replay_status"},

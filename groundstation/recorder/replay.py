@@ -312,7 +312,8 @@ def _ui_child(rlog: ReplayLog, args: argparse.Namespace, endpoint: str, log_dir:
         argv += ["--set", item]
     argv += ["--fleet", rlog.fleet, "--bus-mode", "client", "--connect", endpoint]
     argv += ["--host", args.ui_host, "--port", str(args.ui_port), "--viewer-only"]
-    return Child("ui", argv, log_dir / "ui.log", env=child_env(os.environ, identity))
+    env = child_env(os.environ, identity)
+    return Child("ui", argv, log_dir / "ui.log", env=env, token="ui")
 
 
 def _describe(rlog: ReplayLog) -> str:
@@ -353,7 +354,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
             finally:
                 node.close()
     from groundstation.identities import fresh_identities
-    from groundstation.launcher import free_port, open_hub, write_tool_credentials
+    from groundstation.launcher import (
+        free_port,
+        open_hub,
+        start_when_up,
+        write_tool_credentials,
+    )
 
     identities = fresh_identities(("replay", "viewer"))
     port = args.hub_port or free_port()
@@ -371,10 +377,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
         stack.callback(node.close)
         ui = _ui_child(rlog, args, endpoint, log_dir, identities["viewer"])
         stack.callback(ui.stop)
-        ui.start()
-        if not ui.wait_ready(stop):
+        if not start_when_up(session, rlog.fleet, ui, stop):
             return 1
-        url = ui.ready_line.rsplit(" ", 1)[-1]
+        url = f"http://{args.ui_host}:{args.ui_port}"
         print(f"UI: {url}  (bus {endpoint}, logs in {log_dir})")
         print("replay ready: playing" if not args.paused else "replay ready: paused", flush=True)
         return node.run(stop)
