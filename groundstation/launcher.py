@@ -420,8 +420,12 @@ class LiveSystem:
         if rec is None or rec.alive() or self.recorder_lost:
             return
         self.recorder_lost = True
+        why = ""
+        with contextlib.suppress(OSError):  # its own words, e.g. the disk is full
+            errors = [ln for ln in rec.log_path.read_text().splitlines() if "error:" in ln]
+            why = f": {errors[-1].strip()}" if errors else ""
         _say(
-            f"groundstation: warning: the recorder exited (status {rec.proc.returncode}); "
+            f"groundstation: warning: the recorder exited (status {rec.proc.returncode}){why}; "
             f"the flight goes on unrecorded from here (see {rec.log_path})",
             err=True,
         )

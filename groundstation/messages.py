@@ -724,8 +724,8 @@ class CommandAudit(Message, frozen=True, kw_only=True, tag="command_audit"):
     """Request sent → outcome, ms (``reply`` and ``failed``)."""
 
 
-INPUT_KINDS: Final = ("frame", "scan", "telemetry", "pose", "ack", "operator")
-InputKind = Literal["frame", "scan", "telemetry", "pose", "ack", "operator"]
+INPUT_KINDS: Final = ("frame", "scan", "telemetry", "pose", "ack", "operator", "warning")
+InputKind = Literal["frame", "scan", "telemetry", "pose", "ack", "operator", "warning"]
 MAX_TICK_INPUTS: Final = 4096
 
 
@@ -747,7 +747,8 @@ class InputUsed(msgspec.Struct, frozen=True, kw_only=True):
     ok: bool = True
     """ack: the command succeeded."""
     text: Text = ""
-    """ack: why it failed; operator: the operator's name."""
+    """ack: why it failed; operator: the operator's name; warning: the warning (from outside the
+    mission logic, e.g. a recorder that stopped)."""
 
 
 class ExecutiveTick(Message, frozen=True, kw_only=True, tag="exec_tick"):

@@ -329,8 +329,10 @@ class ExecutiveCore:
         self.in_flight[drone] += 1
         self._commands.append(DroneCommandOut(drone, action))
 
-    def warn(self, text: str) -> None:
-        """A warning from outside the mission logic (e.g. the recorder stopped)."""
+    def warn(self, text: str, now: float) -> None:
+        """A warning from outside the mission logic (e.g. the recorder stopped), received at
+        `now`: an input like any other, so a re-run repeats it."""
+        self._applied("warning", "", now, text=text[: m.MAX_TEXT])
         self._warn(text)
 
     def _warn(self, text: str) -> None:

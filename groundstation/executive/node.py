@@ -93,7 +93,9 @@ class Executive:
         name = key.rsplit("/", 1)[-1]
         if name.startswith("recorder") and not alive:
             with self.lock:
-                self.core.warn(f"{name} stopped: the flight is no longer being recorded")
+                self.core.warn(
+                    f"{name} stopped: the flight is no longer being recorded", time.monotonic()
+                )
 
     @property
     def phase(self) -> str:

@@ -32,6 +32,8 @@ class RerunResult:
     report: dict
     missing_inputs: int = 0  # named by a tick record but absent from the recording
     inexact_ticks: int = 0  # tick records that dropped inputs (not re-run exactly)
+    named: dict[str, int] = field(default_factory=dict)  # inputs named by the ticks, per kind
+    missing: dict[str, int] = field(default_factory=dict)  # of those, absent, per kind
 
 
 def index_messages(
@@ -62,12 +64,18 @@ def rerun(
     """Drive a fresh core with the recorded inputs and tick times."""
     core = ExecutiveCore(mission, auto=auto, seed=seed, started_at=started_at)
     outputs: list[TickOutput] = []
-    missing = inexact = 0
+    inexact = 0
+    named: dict[str, int] = {}
+    missing: dict[str, int] = {}
     for tick in ticks:
         inexact += tick.inputs_dropped > 0
         for u in tick.inputs:
+            named[u.kind] = named.get(u.kind, 0) + 1
             if u.kind == "ack":
                 core.on_ack(u.key, u.action, u.ok, u.text, u.received_s)
+                continue
+            if u.kind == "warning":
+                core.warn(u.text, u.received_s)
                 continue
             name = (u.kind, u.key, u.src, u.seq)
             if u.kind == "operator" and name not in messages:
@@ -80,7 +88,7 @@ def rerun(
                 continue
             msg = messages.get(name)
             if msg is None:
-                missing += 1
+                missing[u.kind] = missing.get(u.kind, 0) + 1
                 continue
             if u.kind == "frame":
                 core.on_frame(msg, u.received_s)  # type: ignore[arg-type]
@@ -90,7 +98,7 @@ def rerun(
                 core.on_operator(msg, u.received_s)  # type: ignore[arg-type]
                 core.take_commands()
         outputs.append(core.tick(tick.now_s, tick.wall_s))
-    return RerunResult(outputs, core.report(), missing, inexact)
+    return RerunResult(outputs, core.report(), sum(missing.values()), inexact, named, missing)
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""`groundstation record`, `log info`, `plot` and `rerun`."""
+"""`groundstation record`, `log info`, `log report`, `plot` and `rerun`."""
 
 from __future__ import annotations
 
@@ -15,6 +15,12 @@ def cmd_log_info(args: argparse.Namespace) -> int:
     from groundstation.recorder.logfile import cmd_log_info
 
     return cmd_log_info(args.file, as_json=args.json)
+
+
+def cmd_log_report(args: argparse.Namespace) -> int:
+    from groundstation.recorder.report_file import cmd_log_report
+
+    return cmd_log_report(args.file, args.json)
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
@@ -42,6 +48,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     q.add_argument("file", help="an MCAP recording")
     q.add_argument("--json", action="store_true", help="machine-readable summary")
     q.set_defaults(func=cmd_log_info)
+    q = logs.add_parser("report", help="the run report, rebuilt from the recording alone")
+    q.add_argument("file", help="an MCAP recording (a truncated one: the flight up to its cut)")
+    q.add_argument("--json", metavar="OUT", help="write the report (JSON) here")
+    q.set_defaults(func=cmd_log_report)
 
     p = sub.add_parser("rerun", help="re-run a recorded flight through the executive (what-if)")
     p.add_argument("file", help="an MCAP recording of a demo, dryrun or run")

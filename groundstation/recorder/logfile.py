@@ -152,6 +152,21 @@ def repair(path: str | Path) -> LogInfo:
     original is kept as ``<path>.truncated``. Returns the repaired file's info."""
     path = Path(path)
     tmp = path.with_name(path.name + ".repairing")
+    try:
+        _rewrite(path, tmp)
+    except OSError as exc:  # e.g. the disk that filled up under the recorder is still full
+        tmp.unlink(missing_ok=True)
+        raise LogFileError(
+            f"{path}: cannot write the repaired copy beside it ({exc.strerror}); free some "
+            "space or copy the file elsewhere and repair it there (the file is unchanged)"
+        ) from None
+    os.replace(path, path.with_name(path.name + ".truncated"))
+    os.replace(tmp, path)
+    return scan(path)
+
+
+def _rewrite(path: Path, tmp: Path) -> None:
+    """Every readable record of `path` into a complete recording at `tmp`."""
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
     with tmp.open("wb") as out:
@@ -196,9 +211,6 @@ def repair(path: str | Path) -> LogInfo:
         writer.finish()
         out.flush()
         os.fsync(out.fileno())
-    os.replace(path, path.with_name(path.name + ".truncated"))
-    os.replace(tmp, path)
-    return scan(path)
 
 
 def info_or_repair(path: str | Path) -> tuple[LogInfo, LogInfo | None]:

@@ -5,8 +5,11 @@ exactly as they were on the bus), schema encoding ``jsonschema`` with a schema g
 message struct (:func:`message_schema`), ``log_time`` = receive time and ``publish_time`` = the
 sender's ``stamp``, both ns since the Unix epoch. Every :class:`~groundstation.messages.Pose` is
 also written as a ``foxglove.FrameTransforms`` on :data:`TF_TOPIC` so Foxglove's 3-D panel shows
-the swarm without set-up. The header's profile is :data:`PROFILE`: that is how ``log info`` tells
-a ground-station recording from a foreign MCAP file.
+the swarm without set-up, and every :class:`~groundstation.messages.VideoFrame` as a
+``foxglove.CompressedImage`` (its JPEG) on ``foxglove/camera/<drone>`` so its image panel shows
+each drone's video (the bus channel keeps the frame for replay). The header's profile is
+:data:`PROFILE`: that is how ``log info`` tells a ground-station recording from a foreign MCAP
+file.
 """
 
 from __future__ import annotations
@@ -30,6 +33,9 @@ FORMAT_VERSION: Final = "1"
 TF_TOPIC: Final = "foxglove/tf"
 """Derived channel of FrameTransforms (not a bus key)."""
 
+CAMERA_TOPIC_PREFIX: Final = "foxglove/camera/"
+"""Derived channels of each drone's video as foxglove.CompressedImage: prefix + drone id."""
+
 WORLD_FRAME: Final = "world"
 """Parent frame of every transform (world ENU)."""
 
@@ -38,6 +44,9 @@ METADATA_NAME: Final = "groundstation"
 
 STATS_NAME: Final = "groundstation.recorder"
 """Name of the recorder's closing counts record (received, written, dropped, seq gaps)."""
+
+REPORT_ATTACHMENT: Final = "report.json"
+"""Name of the live run report attached at the end of a recording."""
 
 CHUNK_BYTES: Final = 256 * 1024
 """Chunks close at this size or at every :meth:`McapLog.flush` (the recorder flushes by time)."""
@@ -119,6 +128,50 @@ FRAME_TRANSFORMS_SCHEMA: Final[dict[str, Any]] = _obj(
 """Foxglove's well-known ``foxglove.FrameTransforms`` JSON schema (its field names)."""
 
 
+COMPRESSED_IMAGE_SCHEMA: Final[dict[str, Any]] = _obj(
+    {
+        "timestamp": FRAME_TRANSFORMS_SCHEMA["properties"]["transforms"]["items"]["properties"][
+            "timestamp"
+        ],
+        "frame_id": {"type": "string"},
+        "data": {"type": "string", "contentEncoding": "base64"},
+        "format": {"type": "string"},
+    },
+    ["timestamp", "frame_id", "data", "format"],
+)
+"""Foxglove's well-known ``foxglove.CompressedImage`` JSON schema (bytes as base64)."""
+
+
+class _Time(msgspec.Struct):
+    sec: int
+    nsec: int
+
+
+class _CompressedImage(msgspec.Struct):
+    timestamp: _Time
+    frame_id: str
+    data: bytes  # msgspec writes bytes as base64, as the schema says
+    format: str
+
+
+def camera_frame_id(drone: str) -> str:
+    """The frame an image of `drone`'s forward camera is in."""
+    return f"{drone}_camera"
+
+
+def compressed_image(frame: m.VideoFrame) -> bytes:
+    """A ``foxglove.CompressedImage`` (JSON) of `frame`'s JPEG, stamped with its arrival."""
+    ns = int(frame.arrived * 1e9)
+    return msgspec.json.encode(
+        _CompressedImage(
+            timestamp=_Time(ns // 1_000_000_000, ns % 1_000_000_000),
+            frame_id=camera_frame_id(frame.drone),
+            data=frame.jpeg,
+            format="jpeg",
+        )
+    )
+
+
 def frame_transforms(pose: m.Pose, time_ns: int) -> dict[str, Any]:
     """A ``foxglove.FrameTransforms`` placing `pose`'s body in the world frame at `time_ns`."""
     q = pose.orientation
@@ -149,6 +202,8 @@ class LogCounts:
     """Bus messages written (FrameTransforms not included)."""
     transforms: int = 0
     """FrameTransforms written."""
+    images: int = 0
+    """CompressedImages written (one per VideoFrame)."""
     untyped: int = 0
     """JSON objects that are no valid message (unknown ``type`` tag, or failing validation):
     written on a channel of their key without schema (message_type ``?``)."""
@@ -194,6 +249,8 @@ class McapLog:
         if cid is None:
             if tag == "foxglove.FrameTransforms":
                 sid = self._schema_id(tag, FRAME_TRANSFORMS_SCHEMA)
+            elif tag == "foxglove.CompressedImage":
+                sid = self._schema_id(tag, COMPRESSED_IMAGE_SCHEMA)
             elif tag in TYPE_BY_TAG:
                 tp = TYPE_BY_TAG[tag]
                 sid = self._schema_id(f"groundstation.{tp.__name__}", message_schema(tp))
@@ -230,6 +287,12 @@ class McapLog:
         self._last_seq[(key, head.src)] = head.seq
         if isinstance(msg, m.Pose):
             self._add_transform(msg, recv_ns, stamp_ns)
+        elif isinstance(msg, m.VideoFrame):
+            cid = self._channel_id(CAMERA_TOPIC_PREFIX + msg.drone, "foxglove.CompressedImage")
+            self._writer.add_message(
+                cid, log_time=recv_ns, data=compressed_image(msg), publish_time=stamp_ns
+            )
+            self.counts.images += 1
         return True
 
     def _add_transform(self, pose: m.Pose, recv_ns: int, stamp_ns: int) -> None:

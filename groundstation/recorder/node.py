@@ -34,7 +34,13 @@ import msgspec
 from groundstation import bus, keys
 from groundstation.errors import ConfigError, GroundStationError
 from groundstation.process import add_bus_arguments, bus_config, stop_on_signals
-from groundstation.recorder.mcap_log import FORMAT_VERSION, METADATA_NAME, STATS_NAME, McapLog
+from groundstation.recorder.mcap_log import (
+    FORMAT_VERSION,
+    METADATA_NAME,
+    REPORT_ATTACHMENT,
+    STATS_NAME,
+    McapLog,
+)
 from groundstation.scenario import load_scenario, scenario_source
 
 log = logging.getLogger("groundstation.recorder")
@@ -45,6 +51,9 @@ FLUSH_PERIOD_S: Final = 0.5
 QUEUE_MAX: Final = 100_000
 """Samples waiting for the writer before new ones are dropped (and counted): bounded memory
 (about 17 s of a 20-drone flight, ~70 MB)."""
+QUEUE_MAX_BYTES: Final = 256 * 1024 * 1024
+"""Payload bytes waiting for the writer before new samples are dropped: video frames are ~100x
+larger than the rest, so the count alone would not bound memory."""
 VERSIONED_PACKAGES: Final = (
     "encirclement-groundstation",
     "eclipse-zenoh",
@@ -131,6 +140,7 @@ class Recorder:
         *,
         flush_period_s: float = FLUSH_PERIOD_S,
         queue_max: int = QUEUE_MAX,
+        queue_max_bytes: int = QUEUE_MAX_BYTES,
         clock_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         self.mlog = mlog
@@ -138,18 +148,37 @@ class Recorder:
         self._period = flush_period_s
         self._clock_ns = clock_ns
         self._queue: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=queue_max)
+        self._max_bytes = queue_max_bytes
+        self._bytes_lock = threading.Lock()
+        self.queued_bytes = 0
         self.received = 0
         self.dropped = 0
-        """Samples refused because the queue was full."""
+        """Samples refused because the queue was full (by count or by bytes)."""
         self.max_backlog = 0
 
     def on_sample(self, key: str, payload: bytes) -> None:
         """Zenoh thread: stamp the receive time and queue."""
         self.received += 1
+        with self._bytes_lock:
+            if self.queued_bytes + len(payload) > self._max_bytes:
+                self.dropped += 1
+                return
+            self.queued_bytes += len(payload)
         try:
             self._queue.put_nowait((key, payload, self._clock_ns()))
         except queue.Full:
+            self._took(payload)
             self.dropped += 1
+
+    def _took(self, payload: bytes) -> None:
+        with self._bytes_lock:
+            self.queued_bytes -= len(payload)
+
+    def _get(self, timeout: float | None) -> tuple[str, bytes, int]:
+        """The oldest queued sample (queue.Empty if none comes within `timeout`; None: now)."""
+        item = self._queue.get(timeout=timeout) if timeout is not None else self._queue.get_nowait()
+        self._took(item[1])
+        return item
 
     def stats(self) -> dict[str, str]:
         """The ``groundstation.recorder`` metadata record: what came in and what was kept."""
@@ -174,9 +203,7 @@ class Recorder:
         next_flush = time.monotonic() + self._period
         while not stop.is_set():
             try:
-                key, payload, recv_ns = self._queue.get(
-                    timeout=max(0.0, next_flush - time.monotonic())
-                )
+                key, payload, recv_ns = self._get(max(0.0, next_flush - time.monotonic()))
                 self.mlog.add(key, payload, recv_ns)
                 self.max_backlog = max(self.max_backlog, self._queue.qsize())
             except queue.Empty:
@@ -189,7 +216,7 @@ class Recorder:
         """Write what is still queued (after the subscriber is closed) and flush."""
         while True:
             try:
-                self.mlog.add(*self._queue.get_nowait())
+                self.mlog.add(*self._get(None))
             except queue.Empty:
                 break
         self._flush()
@@ -203,6 +230,15 @@ def _open_output(path: Path) -> IO[bytes]:
         raise ConfigError("--out", f"{path} exists; choose another file") from None
     except OSError as exc:
         raise ConfigError("--out", f"cannot create {path}: {exc.strerror}") from None
+
+
+def _cannot_write(path: Path, exc: OSError) -> None:
+    print(
+        f"recorder: error: cannot write {path}: {exc}; what was written before stays readable "
+        f"(`groundstation log info {path}` repairs it)",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def record(args: argparse.Namespace) -> int:
@@ -222,32 +258,40 @@ def record(args: argparse.Namespace) -> int:
     )
     out = _open_output(path)
     code = 0
-    with out, bus.open_session(bus_config(args, mission)) as session:
-        library = f"groundstation-recorder (mcap {_versions().get('mcap', '?')})"
-        mlog = McapLog(out, library=library)
-        mlog.add_metadata(METADATA_NAME, meta)
-        rec = Recorder(mlog, out)
-        rec._flush()  # header and metadata on disk before the first sample
-        sub = bus.subscribe_raw(session, keys.everything(fleet), rec.on_sample)
-        token = bus.declare_alive(session, keys.alive(fleet, name))
-        print(f"recorder ready: recording to {path} (pid {os.getpid()})", flush=True)
+    try:
+        with bus.open_session(bus_config(args, mission)) as session:
+            library = f"groundstation-recorder (mcap {_versions().get('mcap', '?')})"
+            mlog = McapLog(out, library=library)
+            mlog.add_metadata(METADATA_NAME, meta)
+            rec = Recorder(mlog, out)
+            rec._flush()  # header and metadata on disk before the first sample
+            sub = bus.subscribe_raw(session, keys.everything(fleet), rec.on_sample)
+            token = bus.declare_alive(session, keys.alive(fleet, name))
+            print(f"recorder ready: recording to {path} (pid {os.getpid()})", flush=True)
+            try:
+                rec.run(stop)
+                sub.close()
+                rec.drain()
+                mlog.add_metadata(STATS_NAME, rec.stats())
+                report = Path(args.attach_report) if args.attach_report else None
+                if report is not None and report.is_file():
+                    mlog.add_attachment(
+                        REPORT_ATTACHMENT, "application/json", report.read_bytes(), time.time_ns()
+                    )
+                mlog.finish()
+            except OSError as exc:  # disk full, disk gone: say so and let the token vanish
+                _cannot_write(path, exc)
+                code = 1
+            finally:
+                sub.close()
+                token.undeclare()
+    finally:
         try:
-            rec.run(stop)
-            sub.close()
-            rec.drain()
-            mlog.add_metadata(STATS_NAME, rec.stats())
-            report = Path(args.attach_report) if args.attach_report else None
-            if report is not None and report.is_file():
-                mlog.add_attachment(
-                    report.name, "application/json", report.read_bytes(), time.time_ns()
-                )
-            mlog.finish()
-        except OSError as exc:  # disk full, disk gone: say so and let the token vanish
-            print(f"recorder: error: cannot write {path}: {exc}", file=sys.stderr, flush=True)
+            out.close()  # what is still buffered; after a write error this fails again
+        except OSError as exc:
+            if code == 0:
+                _cannot_write(path, exc)
             code = 1
-        finally:
-            sub.close()
-            token.undeclare()
     c = mlog.counts
     print(
         f"recorder: wrote {c.messages} messages on {len(c.per_key)} keys to {path} "

@@ -16,12 +16,12 @@ from typing import Any
 
 import msgspec
 import numpy as np
-from mcap.records import Channel, Message, Metadata
+from mcap.records import Attachment, Channel, Footer, Message, Metadata
 
 from groundstation import messages as m
-from groundstation.executive.rerun import compare, index_messages, rerun
+from groundstation.executive.rerun import RerunResult, compare, index_messages, rerun
 from groundstation.recorder import logfile
-from groundstation.recorder.mcap_log import METADATA_NAME
+from groundstation.recorder.mcap_log import METADATA_NAME, REPORT_ATTACHMENT
 from groundstation.scenario import Scenario, with_overrides
 
 
@@ -36,20 +36,25 @@ class Recording:
     setpoints: list[m.VelocitySetpoint] = field(default_factory=list)  # the executive's
     states: list[m.ExecutiveState] = field(default_factory=list)
     undecodable: int = 0
+    seed: int = 0  # from the run metadata
+    complete: bool = False  # the file ends with its footer (not cut short)
+    live_report: dict[str, Any] | None = None  # the run report attached at the end, if any
 
 
-def read_recording(path: str | Path) -> Recording:
-    """Decode a groundstation recording (truncated ones as far as they go)."""
+def read_recording(path: str | Path, *, need_ticks: bool = True) -> Recording:
+    """Decode a groundstation recording (truncated ones as far as they go). Raises
+    LogFileError without run metadata, or without tick records when `need_ticks`."""
     path = Path(path)
-    mission: Scenario | None = None
-    rec: Recording | None = None
+    meta: dict[str, str] | None = None
     pending: list[m.Message] = []
     stats = m.DecodeStats("rerun")
     bad = 0
+    complete = False
+    live_report = None
     ours: set[int] = set()  # the bus's channels (not foxglove/tf and the like)
     for record, _ in logfile.read_records(path):
         if isinstance(record, Metadata) and record.name == METADATA_NAME:
-            mission = msgspec.json.decode(record.metadata["parameters"], type=Scenario)
+            meta = dict(record.metadata)
         elif isinstance(record, Channel) and record.topic.startswith("gs/"):
             ours.add(record.id)
         elif isinstance(record, Message) and record.channel_id in ours:
@@ -58,9 +63,24 @@ def read_recording(path: str | Path) -> Recording:
                 bad += 1
             else:
                 pending.append(msg)
-    if mission is None:
+        elif isinstance(record, Attachment) and record.name == REPORT_ATTACHMENT:
+            try:
+                live_report = json.loads(record.data)
+            except ValueError:
+                live_report = None
+        elif isinstance(record, Footer):
+            complete = True
+    if meta is None:
         raise logfile.LogFileError(f"{path}: no run metadata (parameters) in the recording")
-    rec = Recording(mission, undecodable=bad)
+    mission = msgspec.json.decode(meta["parameters"], type=Scenario)
+    seed = int(meta["seed"]) if meta.get("seed", "").isdigit() else 0
+    rec = Recording(
+        mission,
+        undecodable=bad,
+        seed=seed,
+        complete=complete,
+        live_report=live_report if isinstance(live_report, dict) else None,
+    )
     by_type = {
         m.ExecutiveTick: rec.ticks,
         m.SensingFrame: rec.frames,
@@ -73,7 +93,7 @@ def read_recording(path: str | Path) -> Recording:
                 rec.setpoints.append(msg)
         elif type(msg) in by_type:
             by_type[type(msg)].append(msg)
-    if not rec.ticks:
+    if need_ticks and not rec.ticks:
         raise logfile.LogFileError(
             f"{path}: no executive tick records (exec/tick): the flight cannot be re-run"
         )
@@ -81,16 +101,22 @@ def read_recording(path: str | Path) -> Recording:
     return rec
 
 
+def rerun_core(rec: Recording, mission: Scenario) -> RerunResult:
+    """`mission` flown again by a fresh executive core on the recorded tick records."""
+    first = rec.ticks[0]
+    messages = index_messages(rec.frames, rec.telemetry)
+    return rerun(
+        mission, rec.ticks, messages, seed=first.seed, auto=first.auto, started_at=first.started_s
+    )
+
+
 def rerun_recording(path: str | Path, overrides: list[str]) -> dict[str, Any]:
     """The re-run's report with its ``rerun`` comparison block."""
     rec = read_recording(path)
     mission = with_overrides(rec.mission, overrides) if overrides else rec.mission
     first = rec.ticks[0]
-    messages = index_messages(rec.frames, rec.telemetry)
     t0 = time.perf_counter()
-    result = rerun(
-        mission, rec.ticks, messages, seed=first.seed, auto=first.auto, started_at=first.started_s
-    )
+    result = rerun_core(rec, mission)
     wall = time.perf_counter() - t0
     setpoints: dict[str, dict[int, tuple[float, float, float]]] = {}
     for sp in rec.setpoints:
