@@ -18,7 +18,8 @@ role                  may send, besides subscribing and watching liveliness (eve
 ``operator``          operator commands (query); token ``alive/ui``
 ``viewer``            token ``alive/ui`` only
 ``tester``            ``sim/fault`` queries (dry runs only: fault injection for tests)
-``recorder``          token ``alive/recorder`` (it only listens)
+``recorder``          tokens ``alive/recorder`` and ``alive/recorder<anything>`` (a standalone
+                      recorder's ``--name``, e.g. ``recorder-lab2``); it only listens
 ====================  ===========================================================================
 
 Whoever may send a command (query) may also put its audit copy on ``audit/<command key>`` (the
@@ -104,7 +105,7 @@ def _grants(fleet: str) -> dict[str, list[tuple[tuple[str, ...], list[str]]]]:
         ],
         "viewer": [ui_token],
         "tester": [(("query",), [f"{f}/sim/fault"]), (("put",), [f"{f}/audit/sim/fault"])],
-        "recorder": [(("liveliness_token",), [f"{f}/alive/recorder"])],
+        "recorder": [(("liveliness_token",), [f"{f}/alive/recorder$*"])],
     }
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -13,12 +14,25 @@ import numpy as np
 from groundstation.sim import SimResult
 
 
-def plot_result(result: SimResult, path: str | Path) -> None:
+@dataclass(frozen=True)
+class LoopSeries:
+    """A live run's timing over time (same time axis as the SimResult it is drawn with)."""
+
+    tick_s: np.ndarray  # (K,) time of each executive tick after the first, s
+    rate_hz: np.ndarray  # (K,) 1 / the period that ended at that tick
+    target_hz: float  # the mission's rate
+    latency_s: np.ndarray  # (L,) time of each latency sample (its telemetry's stamp), s
+    latency_ms: np.ndarray  # (L,) mocap sample -> rc command leaving the driver, ms
+
+
+def plot_result(result: SimResult, path: str | Path, loop: LoopSeries | None = None) -> None:
     """Top view (trajectories, true and estimated targets, obstacles, encirclement circles) and
-    the DTSE and AS errors over time, in one PNG."""
+    the DTSE and AS errors over time, in one PNG; with `loop`, also the loop rate and the
+    latency over time."""
     sc = result.scenario
-    fig = plt.figure(figsize=(13, 6.5), constrained_layout=True)
-    grid = fig.add_gridspec(2, 2, width_ratios=[1.15, 1])
+    rows = 2 if loop is None else 4
+    fig = plt.figure(figsize=(13, 3.25 * rows), constrained_layout=True)
+    grid = fig.add_gridspec(rows, 2, width_ratios=[1.15, 1])
     top = fig.add_subplot(grid[:, 0])
     ax_est = fig.add_subplot(grid[0, 1])
     ax_as = fig.add_subplot(grid[1, 1], sharex=ax_est)
@@ -64,5 +78,32 @@ def plot_result(result: SimResult, path: str | Path) -> None:
         ax.grid(alpha=0.3)
         ax.set_yscale("symlog", linthresh=1.0)
         ax.legend(fontsize=7, ncol=3)
+    if loop is not None:
+        ax_as.set_xlabel("")
+        _plot_loop(fig.add_subplot(grid[2, 1], sharex=ax_est), loop, "rate")
+        _plot_loop(fig.add_subplot(grid[3, 1], sharex=ax_est), loop, "latency")
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _plot_loop(ax, loop: LoopSeries, what: str) -> None:
+    if what == "rate":
+        ax.plot(loop.tick_s, loop.rate_hz, ".", ms=2, color="0.6", label="each period")
+        t = loop.tick_s
+        per_s = np.arange(1, t.size + 1) - np.searchsorted(t, t - 1.0, side="right")
+        full = t >= t[0] + 1.0 if t.size else t > 0  # a whole second behind it
+        ax.plot(t[full], per_s[full], "-", color="k", lw=1.0, label="ticks in the last second")
+        ax.axhline(loop.target_hz, color="C3", lw=0.8, ls="--", label=f"{loop.target_hz:g} Hz")
+        ax.set_ylabel("executive loop rate (Hz)")
+        if loop.rate_hz.size:
+            hi = float(np.percentile(loop.rate_hz, 99))
+            ax.set_ylim(0, max(1.5 * loop.target_hz, 1.1 * hi))
+    else:
+        ax.plot(loop.latency_s, loop.latency_ms, ".", ms=2, color="C0", label="each sample")
+        if loop.latency_ms.size:
+            p99 = float(np.percentile(loop.latency_ms, 99))
+            ax.axhline(p99, color="C3", lw=0.8, ls="--", label=f"p99 {p99:.1f} ms")
+        ax.set_ylabel("latency mocap -> rc (ms)")
+        ax.set_xlabel("time (s)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper right")

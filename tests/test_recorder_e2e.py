@@ -23,7 +23,7 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pytest
-from helpers.demo_harness import wait_for_identity
+from helpers.demo_harness import OutputLines, wait_for_identity
 from mcap.reader import make_reader
 
 from groundstation import bus, keys
@@ -38,36 +38,6 @@ SCENARIO = "paper-experiment"
 FLEET = "gs"
 SETTLE_S = 2.0  # a subscriber's interest reaches every publisher within this (route propagation)
 FLUSH_BOUND_S = 1.0  # the issue: data on disk at least once a second
-
-
-class _Lines:
-    """A process's output, line by line, with an event per awaited pattern."""
-
-    def __init__(self, proc: subprocess.Popen) -> None:
-        self.lines: list[tuple[float, str]] = []
-        self.cond = threading.Condition()
-        self._thread = threading.Thread(target=self._pump, args=(proc,), daemon=True)
-        self._thread.start()
-
-    def _pump(self, proc: subprocess.Popen) -> None:
-        for line in proc.stdout:
-            with self.cond:
-                self.lines.append((time.time(), line.rstrip("\n")))
-                self.cond.notify_all()
-
-    def wait_for(self, pattern: str, timeout_s: float) -> tuple[float, str]:
-        rx = re.compile(pattern)
-        with self.cond:
-            found = self.cond.wait_for(
-                lambda: next((x for x in self.lines if rx.search(x[1])), None), timeout_s
-            )
-        assert found, f"no {pattern!r} in:\n" + "\n".join(t for _, t in self.lines[-40:])
-        return found
-
-    def text(self) -> str:
-        self._thread.join(10)
-        with self.cond:
-            return "\n".join(t for _, t in self.lines)
 
 
 @pytest.fixture(scope="module")
@@ -149,9 +119,9 @@ def run(tmp_path_factory):
                 text=True,
                 env=child_env(os.environ, recorder),
             )
-            rec_out = _Lines(standalone)
+            rec_out = OutputLines(standalone)
             rec_out.wait_for(r"recorder ready", 60)
-            demo_out = _Lines(demo)
+            demo_out = OutputLines(demo)
             demo_out.wait_for(r"phase: encircle", 90)
             log_text = (tmp / "logs" / "recorder.log").read_text()
             pid = int(re.search(r"\(pid (\d+)\)", log_text).group(1))

@@ -20,7 +20,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from groundstation.errors import GroundStationError
-from groundstation.recorder.mcap_log import METADATA_NAME, PROFILE
+from groundstation.recorder.mcap_log import METADATA_NAME, PROFILE, REPAIR_NAME
 
 
 class LogFileError(GroundStationError):
@@ -169,9 +169,11 @@ def _rewrite(path: Path, tmp: Path) -> None:
     """Every readable record of `path` into a complete recording at `tmp`."""
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
+    readable = 0  # end of the last complete record
     with tmp.open("wb") as out:
         writer: Writer | None = None
-        for record, _ in _records(path):
+        for record, end in _records(path):
+            readable = end
             if isinstance(record, Header):
                 _check_ours(path, record)
                 writer = Writer(out, compression=CompressionType.ZSTD)
@@ -208,6 +210,10 @@ def _rewrite(path: Path, tmp: Path) -> None:
                     record.data,
                 )
         assert writer is not None
+        original = str(path.stat().st_size)
+        writer.add_metadata(
+            REPAIR_NAME, {"original_bytes": original, "readable_bytes": str(readable)}
+        )
         writer.finish()
         out.flush()
         os.fsync(out.fileno())

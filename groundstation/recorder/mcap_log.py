@@ -45,6 +45,9 @@ METADATA_NAME: Final = "groundstation"
 STATS_NAME: Final = "groundstation.recorder"
 """Name of the recorder's closing counts record (received, written, dropped, seq gaps)."""
 
+REPAIR_NAME: Final = "groundstation.repair"
+"""Metadata record `log info` adds to a recording it repaired (it was cut short)."""
+
 REPORT_ATTACHMENT: Final = "report.json"
 """Name of the live run report attached at the end of a recording."""
 

@@ -247,6 +247,8 @@ def record(args: argparse.Namespace) -> int:
     mission = load_scenario(args.mission, args.set)
     fleet = keys.check_id(args.fleet or mission.mission.fleet, "--fleet")
     name = keys.check_id(args.name, "--name")
+    if not name.startswith(PROCESS):  # the ACL's grant and the executive's watch say so
+        raise ConfigError("--name", f"{name!r}: a recorder's name starts with {PROCESS!r}")
     path = Path(args.out) if args.out else default_record_path(mission.name)
     start_ns = time.time_ns()
     meta = run_metadata(
@@ -305,7 +307,11 @@ def record(args: argparse.Namespace) -> int:
 def add_record_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
     p.add_argument("--out", help="MCAP file (default runs/<UTC date-time>-<mission>.mcap)")
-    p.add_argument("--name", default=PROCESS, help="process name (liveliness token)")
+    p.add_argument(
+        "--name",
+        default=PROCESS,
+        help="liveliness token name, 'recorder' + anything (the executive warns when it leaves)",
+    )
     p.add_argument("--seed", type=int, help="the run's seed, for the metadata")
     p.add_argument("--command-line", help="the run's command line, for the metadata")
     p.add_argument("--attach-report", metavar="FILE", help="attach this report at the end")

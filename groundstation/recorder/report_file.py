@@ -38,6 +38,11 @@ def _unavailable(rec: Recording, named: dict[str, int], missing: dict[str, int])
     kind (the phases wait on drone state and mocap; latency travels only in telemetry)."""
     if not rec.ticks:
         return "no executive tick records (gs/<fleet>/exec/tick) in the recording"
+    if rec.ticks[0].seq > 0:  # the core cannot start from the middle of a flight
+        return (
+            f"the recording begins at the executive's tick {rec.ticks[0].seq} "
+            "(gs/<fleet>/exec/tick): the start of the flight is not in it"
+        )
     absent = [k for k, n in named.items() if n and missing.get(k, 0) == n]
     if absent:
         topics = ", ".join(INPUT_TOPICS.get(k, k) for k in sorted(absent))

@@ -21,7 +21,7 @@ from mcap.records import Attachment, Channel, Footer, Message, Metadata
 from groundstation import messages as m
 from groundstation.executive.rerun import RerunResult, compare, index_messages, rerun
 from groundstation.recorder import logfile
-from groundstation.recorder.mcap_log import METADATA_NAME, REPORT_ATTACHMENT
+from groundstation.recorder.mcap_log import METADATA_NAME, REPAIR_NAME, REPORT_ATTACHMENT
 from groundstation.scenario import Scenario, with_overrides
 
 
@@ -37,7 +37,7 @@ class Recording:
     states: list[m.ExecutiveState] = field(default_factory=list)
     undecodable: int = 0
     seed: int = 0  # from the run metadata
-    complete: bool = False  # the file ends with its footer (not cut short)
+    complete: bool = False  # the whole flight: not cut short (nor repaired after a cut)
     live_report: dict[str, Any] | None = None  # the run report attached at the end, if any
 
 
@@ -49,12 +49,14 @@ def read_recording(path: str | Path, *, need_ticks: bool = True) -> Recording:
     pending: list[m.Message] = []
     stats = m.DecodeStats("rerun")
     bad = 0
-    complete = False
+    complete = repaired = False
     live_report = None
     ours: set[int] = set()  # the bus's channels (not foxglove/tf and the like)
     for record, _ in logfile.read_records(path):
         if isinstance(record, Metadata) and record.name == METADATA_NAME:
             meta = dict(record.metadata)
+        elif isinstance(record, Metadata) and record.name == REPAIR_NAME:
+            repaired = True
         elif isinstance(record, Channel) and record.topic.startswith("gs/"):
             ours.add(record.id)
         elif isinstance(record, Message) and record.channel_id in ours:
@@ -78,7 +80,7 @@ def read_recording(path: str | Path, *, need_ticks: bool = True) -> Recording:
         mission,
         undecodable=bad,
         seed=seed,
-        complete=complete,
+        complete=complete and not repaired,
         live_report=live_report if isinstance(live_report, dict) else None,
     )
     by_type = {

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -38,6 +39,36 @@ def wait_for_identity(
             raise AssertionError(f"the launcher wrote no {path}")
         time.sleep(0.02)
     return read_env_file(path)
+
+
+class OutputLines:
+    """A process's output, line by line with its arrival time, and waits for a pattern."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.lines: list[tuple[float, str]] = []
+        self.cond = threading.Condition()
+        self._thread = threading.Thread(target=self._pump, args=(proc,), daemon=True)
+        self._thread.start()
+
+    def _pump(self, proc: subprocess.Popen) -> None:
+        for line in proc.stdout:
+            with self.cond:
+                self.lines.append((time.time(), line.rstrip("\n")))
+                self.cond.notify_all()
+
+    def wait_for(self, pattern: str, timeout_s: float) -> tuple[float, str]:
+        rx = re.compile(pattern)
+        with self.cond:
+            found = self.cond.wait_for(
+                lambda: next((x for x in self.lines if rx.search(x[1])), None), timeout_s
+            )
+        assert found, f"no {pattern!r} in:\n" + "\n".join(t for _, t in self.lines[-40:])
+        return found
+
+    def text(self) -> str:
+        self._thread.join(10)
+        with self.cond:
+            return "\n".join(t for _, t in self.lines)
 
 
 class DemoRun:
