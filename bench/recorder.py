@@ -7,8 +7,11 @@ at 10 Hz; the sim's MocapFrame at 100 Hz; the ExecutiveState at 30 Hz. A real re
 (`python -m groundstation.recorder`) records it for DURATION_S. Printed per drone count:
 messages/s and bytes/s written, the recorder's CPU % (of one core), messages lost in the
 recorder (must be 0) and on the bus before reaching it (publisher sequence gaps), and its RSS
-at 5 s and at the end.
-Run: ./run.sh bench recorder   (or .venv/bin/python bench/recorder.py [SECONDS [4,20]])
+at 5 s and at the end. With ``--video``, every drone also sends a VideoFrame at the default
+video.bus_rate_hz (5 Hz) with a 320x240 JPEG of a textured image (~15 kB, a real camera's
+size; the dry run's rendered frames are ~5 kB), which the recorder also writes as a
+foxglove.CompressedImage.
+Run: ./run.sh bench recorder   (or .venv/bin/python bench/recorder.py [SECONDS [4,20]] [--video])
 """
 
 from __future__ import annotations
@@ -29,8 +32,11 @@ from groundstation import messages as m
 from groundstation.launcher import free_port
 from groundstation.recorder.logfile import scan
 
-DURATION_S = float(sys.argv[1]) if len(sys.argv) > 1 else 30.0
-DRONE_COUNTS = [int(x) for x in sys.argv[2].split(",")] if len(sys.argv) > 2 else [4, 20]
+VIDEO = "--video" in sys.argv
+ARGS = [a for a in sys.argv[1:] if a != "--video"]
+DURATION_S = float(ARGS[0]) if ARGS else 30.0
+DRONE_COUNTS = [int(x) for x in ARGS[1].split(",")] if len(ARGS) > 1 else [4, 20]
+VIDEO_EVERY = 20  # of the 100 Hz frames: 5 Hz per drone
 FLEET = "bench"
 TICKS = os.sysconf("SC_CLK_TCK")
 
@@ -49,6 +55,18 @@ def _rss_mb(pid: int) -> float:
 
 def _v(x: float, y: float, z: float = 0.0) -> m.Vec3:
     return m.Vec3(x=x, y=y, z=z)
+
+
+def _jpeg(seed: int) -> bytes:
+    """A 320x240 JPEG (quality 70) of a smooth random texture: a camera-like size."""
+    import cv2
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    noise = rng.uniform(0, 255, (240, 320, 3)).astype(np.float32)
+    img = cv2.GaussianBlur(noise, (0, 0), 2.0)
+    img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 70])[1].tobytes()
 
 
 def run(n: int) -> dict:
@@ -71,6 +89,11 @@ def run(n: int) -> dict:
         }
         frame_pub = bus.Publisher(s, keys.sim_mocap(FLEET), m.MocapFrame, src="sim_backend")
         state_pub = bus.Publisher(s, keys.exec_state(FLEET), m.ExecutiveState, src="executive")
+        video = {
+            d: bus.Publisher(s, keys.video(FLEET, d), m.VideoFrame, src="tello_video")
+            for d in (drones if VIDEO else [])
+        }
+        jpegs = {d: _jpeg(i) for i, d in enumerate(video)}
         rec = subprocess.Popen(
             [
                 sys.executable,
@@ -132,6 +155,14 @@ def run(n: int) -> dict:
                             link_age_s=0.05,
                         )
                     )
+            if k % VIDEO_EVERY == 0:
+                for d, pub in video.items():
+                    jpeg = jpegs[d]
+                    pub.put(
+                        m.VideoFrame(
+                            drone=d, jpeg=jpeg, width=320, height=240, arrived=now, frame=k
+                        )
+                    )
             if k % 3 == 0:
                 statuses = [m.DroneStatus(drone=d, position=_v(0, 0, 1)) for d in drones]
                 state_pub.put(m.ExecutiveState(phase="encircle", drones=statuses))
@@ -164,12 +195,14 @@ def run(n: int) -> dict:
         if len(rss) >= 4
         else float("nan"),
         "tail": tail.strip().splitlines()[-1:],
+        "jpeg_bytes": sum(len(j) for j in jpegs.values()) / max(1, len(jpegs)),
     }
 
 
 def main() -> None:
     print(describe())
-    print(f"recorder benchmark, {DURATION_S:.0f} s per run")
+    video = ", with video (one stream per drone, 5 Hz each)" if VIDEO else ""
+    print(f"recorder benchmark, {DURATION_S:.0f} s per run{video}")
     for n in DRONE_COUNTS:
         r = run(n)
         print(
@@ -179,7 +212,9 @@ def main() -> None:
             f"{r['lost_on_bus']}, max backlog {r['max_backlog']}, "
             f"RSS {r['rss_mb_5s']:.0f} MB at 5 s -> "
             f"{r['rss_mb_end']:.0f} MB at the end, {r['rss_mb_per_min_2nd_half']:+.1f} MB/min over "
-            f"the second half ({r['frames_per_s']:.0f} frames/s published)"
+            f"the second half ({r['frames_per_s']:.0f} frames/s published"
+            + (f", JPEG {r['jpeg_bytes'] / 1e3:.1f} kB" if VIDEO else "")
+            + ")"
         )
 
 

@@ -182,6 +182,8 @@ def test_a_rerun_of_the_tick_records_repeats_the_setpoints_exactly():
     for k in range(120):
         now = k * 0.05
         world.feed(now, 1000.0 + now)
+        if k == 90:  # a warning from outside the mission logic is an input like the others
+            core.warn("recorder-b stopped: the flight is no longer being recorded", now)
         out = core.tick(now, 1000.0 + now)
         world.answer(out.commands)
         outputs.append(out)
@@ -189,6 +191,9 @@ def test_a_rerun_of_the_tick_records_repeats_the_setpoints_exactly():
     ticks = [o.consumed for o in outputs]
     again = rerun(MISSION, ticks, messages, seed=7, auto=True, started_at=0.0)
     assert again.missing_inputs == 0 and again.inexact_ticks == 0
+    assert again.named["warning"] == 1
+    assert again.report == core.report()  # the run report too, warnings included
+    assert any("recorder-b stopped" in w for w in again.report["warnings"])
     recorded = {}
     for o in outputs:  # as the recording holds them: per drone, by publisher seq
         for d, v in o.setpoints.items():

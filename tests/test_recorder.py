@@ -8,6 +8,7 @@ one line.
 
 from __future__ import annotations
 
+import base64
 import json
 import subprocess
 import sys
@@ -22,12 +23,15 @@ from test_messages import samples
 from groundstation import messages as m
 from groundstation.recorder import logfile
 from groundstation.recorder.mcap_log import (
+    COMPRESSED_IMAGE_SCHEMA,
     FRAME_TRANSFORMS_SCHEMA,
     PROFILE,
     McapLog,
+    compressed_image,
     frame_transforms,
     message_schema,
 )
+from groundstation.recorder.node import Recorder
 
 STAMP = 1_700_000_000.0
 
@@ -68,6 +72,35 @@ def test_frame_transforms_follow_the_well_known_schema() -> None:
     tf = out["transforms"][0]
     assert tf["timestamp"] == {"sec": 1_700_000_000, "nsec": 123_456_789}
     assert (tf["child_frame_id"], tf["rotation"]["w"]) == ("ugv1", 1.0)
+
+
+def test_compressed_image_follows_the_well_known_schema() -> None:
+    frame = m.VideoFrame(
+        drone="tello1",
+        jpeg=b"\xff\xd8\xff\xe0abc",
+        width=32,
+        height=24,
+        arrived=STAMP + 0.25,
+        frame=3,
+    )
+    out = json.loads(compressed_image(frame))
+    jsonschema.Draft202012Validator(COMPRESSED_IMAGE_SCHEMA).validate(out)
+    assert out["timestamp"] == {"sec": int(STAMP), "nsec": 250_000_000}
+    assert (out["format"], out["frame_id"]) == ("jpeg", "tello1_camera")
+    assert base64.b64decode(out["data"]) == frame.jpeg
+
+
+def test_the_recorder_queue_is_bounded_in_bytes_too(tmp_path) -> None:
+    with (tmp_path / "q.mcap").open("wb") as f:
+        rec = Recorder(McapLog(f, library="test"), f, queue_max_bytes=10_000, clock_ns=lambda: 1)
+        big = b"x" * 4_000  # a video frame, say
+        for _ in range(3):
+            rec.on_sample("gs/f/drone/d1/video", big)
+        assert (rec.received, rec.dropped, rec.queued_bytes) == (3, 1, 8_000)
+        rec.drain()  # written (as unreadable: not JSON), and the bytes are free again
+        assert rec.queued_bytes == 0 and rec.mlog.counts.unreadable == 2
+        rec.on_sample("gs/f/drone/d1/video", big)
+        assert rec.dropped == 1
 
 
 def _telemetry(seq: int) -> bytes:
@@ -136,8 +169,11 @@ def test_truncated_recording_is_repaired_keeping_every_complete_chunk(tmp_path) 
         reader = make_reader(f)
         assert reader.get_summary().statistics.message_count == 200
         assert [msg.sequence for _, _, msg in reader.iter_messages()] == list(range(200))
-        assert [md.name for md in reader.iter_metadata()] == ["groundstation"]
-    assert (tmp_path / "cut.mcap.truncated").stat().st_size < len(data)
+        meta = {md.name: md.metadata for md in reader.iter_metadata()}
+    assert list(meta) == ["groundstation", "groundstation.repair"]  # it says it was cut
+    cut_size = (tmp_path / "cut.mcap.truncated").stat().st_size
+    assert cut_size == int(meta["groundstation.repair"]["original_bytes"]) < len(data)
+    assert int(meta["groundstation.repair"]["readable_bytes"]) <= cut_size
     assert logfile.scan(path).complete
 
 

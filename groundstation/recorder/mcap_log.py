@@ -164,10 +164,11 @@ def camera_frame_id(drone: str) -> str:
 
 def compressed_image(frame: m.VideoFrame) -> bytes:
     """A ``foxglove.CompressedImage`` (JSON) of `frame`'s JPEG, stamped with its arrival."""
-    ns = int(frame.arrived * 1e9)
+    sec = int(frame.arrived)  # split before scaling: s * 1e9 as a float is off by ~100 ns
+    nsec = min(999_999_999, round((frame.arrived - sec) * 1e9))
     return msgspec.json.encode(
         _CompressedImage(
-            timestamp=_Time(ns // 1_000_000_000, ns % 1_000_000_000),
+            timestamp=_Time(sec, nsec),
             frame_id=camera_frame_id(frame.drone),
             data=frame.jpeg,
             format="jpeg",
