@@ -177,9 +177,9 @@ def test_truncated_recording_is_repaired_keeping_every_complete_chunk(tmp_path) 
     assert logfile.scan(path).complete
 
 
-def _log_info(path: Path) -> subprocess.CompletedProcess:
+def _log_info(path: Path, command: str = "info") -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "groundstation.cli", "log", "info", str(path)],
+        [sys.executable, "-m", "groundstation.cli", "log", command, str(path)],
         capture_output=True,
         text=True,
         timeout=60,
@@ -216,12 +216,13 @@ def test_bad_recordings_exit_2_with_one_line(tmp_path, make, words) -> None:
     if make is not None:
         make(path)
     before = path.read_bytes() if path.exists() else None
-    out = _log_info(path)
-    assert out.returncode == 2
-    assert out.stdout == ""
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and words in lines[0], out.stderr
-    assert (path.read_bytes() if path.exists() else None) == before  # nothing touched
+    for command in ("info", "report"):
+        out = _log_info(path, command)
+        assert out.returncode == 2
+        assert out.stdout == ""
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and words in lines[0], out.stderr
+        assert (path.read_bytes() if path.exists() else None) == before  # nothing touched
 
 
 def test_invalid_payloads_are_kept_apart_from_the_typed_channel(tmp_path) -> None:
