@@ -237,22 +237,91 @@ def test_what_the_full_disk_holds_is_readable_after_repair(run, tmp_path) -> Non
 
 
 # ---- the report from the recording -------------------------------------------------------
-def test_report_from_the_recording_equals_the_live_report(run, tmp_path) -> None:
-    out = tmp_path / "rebuilt.json"
-    done = _cli("log", "report", str(run["recording"]), "--json", str(out))
+def _report(path: Path, out: Path) -> tuple[dict, dict, str]:
+    """(report, its from_recording block, printed summary) of `log report`."""
+    done = _cli("log", "report", str(path), "--json", str(out))
     assert done.returncode == 0, done.stdout + done.stderr
-    rebuilt, live = json.loads(out.read_text()), _attached_report(run["recording"])
+    report = json.loads(out.read_text())
+    return report, report.pop("from_recording"), done.stdout
+
+
+def _lossless(src: dict) -> bool:
+    return not src["missing_inputs"] and src["ticks_missing"] == 0
+
+
+def _bus_lost_some(path: Path) -> int:
+    """Messages the recorder saw missing by their publishers' sequence numbers."""
+    with path.open("rb") as f:
+        meta = {md.name: md.metadata for md in make_reader(f).iter_metadata()}
+    return int(meta["groundstation.recorder"]["seq_gaps"])
+
+
+def test_report_from_the_recording_equals_the_live_report(run, tmp_path) -> None:
+    rebuilt, src, printed = _report(run["recording"], tmp_path / "rebuilt.json")
+    live = _attached_report(run["recording"])
     assert live == run["report"]  # the attachment is the live report
-    src = rebuilt.pop("from_recording")
-    assert src["complete"] and not src["cannot_compute"]
-    assert not src["missing_inputs"] and src["ticks_missing"] == 0, src
+    assert src["complete"] and not src["cannot_compute"] and set(rebuilt) == set(live), src
+    if not _lossless(src):
+        # On a loaded machine the bus may drop a sample on its way to the recorder (DROP
+        # after 20 ms; the flight path never waits on a recorder). Then the report cannot be
+        # exact, and it must say so, and the recorder must have seen the gap.
+        assert "inexact" in printed and _bus_lost_some(run["recording"]) > 0, src
+        return
     # Exact, every key: the core re-runs on the executive's own receive times (in its tick
     # records), so no figure depends on when the recorder got a message. That includes the
     # loop rate and latency, and the warning that recorder-full stopped.
-    assert set(rebuilt) == set(live)
     for key in live:
         assert rebuilt[key] == live[key], key
-    assert f"{len(live)} of {len(live)} keys equal" in done.stdout
+    assert f"{len(live)} of {len(live)} keys equal" in printed
+
+
+EXACT_WITH_LOSSES = (
+    *MISSION_KEYS,
+    "steps",
+    "dt_s",
+    "loop_rate_hz",
+    "loop_period_p99_ms",
+    "assignment",
+    "cbaa_rounds",
+    "collisions",
+    "preflight_failures",
+    "taken_out",
+)
+"""Keys that stay exact when a few telemetry messages are missing: the tick times are in the
+tick records themselves. (Not `final_phase`: the landing ends on each drone's last telemetry,
+and without it the re-run stays in `land`.)"""
+
+
+def _close(a: float | None, b: float | None, rel: float, abs_: float) -> bool:
+    return a is not None and b is not None and abs(a - b) <= rel * abs(b) + abs_
+
+
+def test_report_from_a_recording_that_lost_telemetry(run, tmp_path) -> None:
+    # As a recorder on a congested link would have it: 1 % of the telemetry missing.
+    rows = [(t, msg) for t, _, msg in _messages(run["recording"]) if t.endswith("/telemetry")]
+    gone = {(t, msg.sequence) for t, msg in random.Random(231).sample(rows, len(rows) // 100)}
+    path = tmp_path / "lossy.mcap"
+    _without(run["recording"], path, lambda t, msg: (t, msg.sequence) in gone)
+    whole, whole_src, _ = _report(run["recording"], tmp_path / "whole.json")
+    lossy, src, printed = _report(path, tmp_path / "lossy.json")
+    named_lost = src["missing_inputs"]["telemetry"] - whole_src["missing_inputs"].get(
+        "telemetry", 0
+    )
+    assert 0 < named_lost <= len(gone) and len(gone) > 5 and not src["cannot_compute"]
+    assert "inexact" in printed
+    # The tolerance, against the report of the same file with nothing taken out: the core
+    # flies those ticks on the drone's previous telemetry (one period, 0.1 s, older), so the
+    # errors move a little; the latency has ~2 samples fewer per message (20 Hz setpoints,
+    # 10 Hz telemetry), and ~1 % of the samples gone at random move a percentile about a step.
+    for key in EXACT_WITH_LOSSES:
+        assert lossy[key] == whole[key], key
+    lat, whole_lat = lossy["latency_ms"], whole["latency_ms"]
+    assert 0 < whole_lat["samples"] - lat["samples"] <= 4 * named_lost
+    for q in ("p50", "p99"):
+        assert _close(lat[q], whole_lat[q], 0.1, 0.5), (q, lat, whole_lat)
+    for key in ("estimation_error_m", "as_error_m"):
+        for q in ("mean", "p95"):
+            assert _close(lossy[key][q], whole[key][q], 0.1, 0.01), (key, q)
 
 
 def test_report_from_a_recording_cut_like_a_kill_9(run, tmp_path) -> None:
@@ -261,26 +330,21 @@ def test_report_from_a_recording_cut_like_a_kill_9(run, tmp_path) -> None:
     cut = tmp_path / "killed.mcap"
     cut.write_bytes(data[: int(len(data) * random.Random(230).uniform(0.4, 0.7))])
     assert _cli("log", "info", str(cut)).returncode == 0
-    live = run["report"]
-    out = tmp_path / "killed.json"
-    done = _cli("log", "report", str(cut), "--json", str(out))
-    assert done.returncode == 0, done.stdout + done.stderr
-    assert "cut short" in done.stdout
-    r = json.loads(out.read_text())
-    src = r.pop("from_recording")
+    whole, whole_src, _ = _report(run["recording"], tmp_path / "whole.json")
+    r, src, printed = _report(cut, tmp_path / "killed.json")
+    assert "cut short" in printed
     assert not src["complete"] and not src["cannot_compute"] and src["ticks"] > 50
-    assert set(r) == set(live)
-    assert 0 < r["steps"] < live["steps"] and r["as_error_m"]["p95"] is not None
+    assert set(r) == set(whole) and src["flown_s"] < whole_src["flown_s"]
+    if _lossless(whole_src):  # (a tick record lost on the bus can leave the core behind)
+        assert 0 < r["steps"] < whole["steps"] and r["as_error_m"]["p95"] is not None
     # The full disk's recording (unrepaired) began mid-flight: nothing the core could fly.
-    done = _cli("log", "report", str(run["tmp"] / "full.mcap"), "--json", str(out))
-    assert done.returncode == 0, done.stdout + done.stderr
-    r = json.loads(out.read_text())
-    why = set(r["from_recording"]["cannot_compute"].values())
+    r, src, _ = _report(run["tmp"] / "full.mcap", tmp_path / "full.json")
+    why = set(src["cannot_compute"].values())
     assert len(why) == 1 and "the start of the flight is not in it" in why.pop()
 
 
 def _without(src: Path, dst: Path, drop) -> None:
-    """A copy of a recording without the channels whose topic `drop` accepts."""
+    """A copy of a recording without the messages `drop(topic, message)` accepts."""
     with src.open("rb") as f, dst.open("wb") as out:
         reader = make_reader(f)
         header = reader.get_header()
@@ -291,7 +355,7 @@ def _without(src: Path, dst: Path, drop) -> None:
         schemas: dict[int, int] = {}
         channels: dict[int, int] = {}
         for schema, ch, msg in reader.iter_messages():
-            if drop(ch.topic):
+            if drop(ch.topic, msg):
                 continue
             if ch.id not in channels:
                 sid = 0
@@ -308,8 +372,8 @@ def _without(src: Path, dst: Path, drop) -> None:
 
 def test_report_names_the_keys_it_cannot_compute_without_a_topic(run, tmp_path) -> None:
     cases = {
-        "telemetry": (lambda t: t.endswith("/telemetry"), "telemetry"),
-        "ticks": (lambda t: t.endswith("/exec/tick"), "exec/tick"),
+        "telemetry": (lambda t, _: t.endswith("/telemetry"), "telemetry"),
+        "ticks": (lambda t, _: t.endswith("/exec/tick"), "exec/tick"),
     }
     for name, (drop, topic) in cases.items():
         path, out = tmp_path / f"no-{name}.mcap", tmp_path / f"no-{name}.json"
