@@ -9,7 +9,9 @@ one line.
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -260,3 +262,28 @@ def test_demo_refuses_to_overwrite_a_recording(tmp_path) -> None:
         f"groundstation: error: --record: {old} exists; choose another file"
     ]
     assert old.read_bytes() == b"precious"
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="mounts a full tmpfs (root)")
+def test_a_recorder_that_cannot_write_its_header_refuses_to_start(tmp_path) -> None:
+    full = tmp_path / "full"  # a 4 kB tmpfs, filled: ENOSPC from the first write
+    full.mkdir()
+    mount = ["mount", "-t", "tmpfs", "-o", "size=4k", "tmpfs", str(full)]
+    if subprocess.run(mount, capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        with contextlib.suppress(OSError), (full / "fill").open("wb", buffering=0) as f:
+            while f.write(b"\0" * 4096):
+                pass
+        argv = ["-m", "groundstation.recorder", "--mission", "paper-experiment"]
+        out = subprocess.run(
+            [sys.executable, *argv, "--out", str(full / "r.mcap")],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    finally:
+        subprocess.run(["umount", "-l", str(full)], capture_output=True)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot write" in lines[0] and "No space left" in lines[0]

@@ -260,13 +260,18 @@ def record(args: argparse.Namespace) -> int:
     )
     out = _open_output(path)
     code = 0
+    started = False
     try:
         with bus.open_session(bus_config(args, mission)) as session:
             library = f"groundstation-recorder (mcap {_versions().get('mcap', '?')})"
-            mlog = McapLog(out, library=library)
-            mlog.add_metadata(METADATA_NAME, meta)
-            rec = Recorder(mlog, out)
-            rec._flush()  # header and metadata on disk before the first sample
+            try:
+                mlog = McapLog(out, library=library)
+                mlog.add_metadata(METADATA_NAME, meta)
+                rec = Recorder(mlog, out)
+                rec._flush()  # header and metadata on disk before the first sample
+            except OSError as exc:  # a disk full from the start: the recorder cannot start
+                raise ConfigError("--out", f"cannot write {path}: {exc.strerror}") from None
+            started = True
             sub = bus.subscribe_raw(session, keys.everything(fleet), rec.on_sample)
             token = bus.declare_alive(session, keys.alive(fleet, name))
             print(f"recorder ready: recording to {path} (pid {os.getpid()})", flush=True)
@@ -291,7 +296,7 @@ def record(args: argparse.Namespace) -> int:
         try:
             out.close()  # what is still buffered; after a write error this fails again
         except OSError as exc:
-            if code == 0:
+            if code == 0 and started:
                 _cannot_write(path, exc)
             code = 1
     c = mlog.counts
