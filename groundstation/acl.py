@@ -18,7 +18,8 @@ role                  may send, besides subscribing and watching liveliness (eve
 ``operator``          operator commands (query); token ``alive/ui``
 ``viewer``            token ``alive/ui`` only
 ``tester``            ``sim/fault`` queries (dry runs only: fault injection for tests)
-``recorder``          token ``alive/recorder`` (it only listens)
+``recorder``          tokens ``alive/recorder`` and ``alive/recorder<anything>`` (a standalone
+                      recorder's ``--name``, e.g. ``recorder-lab2``); it only listens
 ``replay``            the recorded *state* only (:data:`REPLAYED_STATE`: telemetry, video, poses,
                       ``exec/state``, ``exec/tick``, ``sim/truth``), ``replay/status``; token
                       ``alive/replay``. Never setpoints, commands or the executive's inputs
@@ -134,7 +135,7 @@ def _grants(fleet: str) -> dict[str, list[tuple[tuple[str, ...], list[str]]]]:
         ],
         "viewer": [ui_token, timeline],
         "tester": [(("query",), [f"{f}/sim/fault"]), (("put",), [f"{f}/audit/sim/fault"])],
-        "recorder": [(("liveliness_token",), [f"{f}/alive/recorder"])],
+        "recorder": [(("liveliness_token",), [f"{f}/alive/recorder$*"])],
         "replay": [
             (("put",), [*(f"{f}/{k}" for k in REPLAYED_STATE), f"{f}/replay/status"]),
             (("liveliness_token",), [f"{f}/alive/replay"]),

@@ -20,7 +20,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from groundstation.errors import GroundStationError
-from groundstation.recorder.mcap_log import METADATA_NAME, PROFILE
+from groundstation.recorder.mcap_log import METADATA_NAME, PROFILE, REPAIR_NAME
 
 
 class LogFileError(GroundStationError):
@@ -152,11 +152,28 @@ def repair(path: str | Path) -> LogInfo:
     original is kept as ``<path>.truncated``. Returns the repaired file's info."""
     path = Path(path)
     tmp = path.with_name(path.name + ".repairing")
+    try:
+        _rewrite(path, tmp)
+    except OSError as exc:  # e.g. the disk that filled up under the recorder is still full
+        tmp.unlink(missing_ok=True)
+        raise LogFileError(
+            f"{path}: cannot write the repaired copy beside it ({exc.strerror}); free some "
+            "space or copy the file elsewhere and repair it there (the file is unchanged)"
+        ) from None
+    os.replace(path, path.with_name(path.name + ".truncated"))
+    os.replace(tmp, path)
+    return scan(path)
+
+
+def _rewrite(path: Path, tmp: Path) -> None:
+    """Every readable record of `path` into a complete recording at `tmp`."""
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
+    readable = 0  # end of the last complete record
     with tmp.open("wb") as out:
         writer: Writer | None = None
-        for record, _ in _records(path):
+        for record, end in _records(path):
+            readable = end
             if isinstance(record, Header):
                 _check_ours(path, record)
                 writer = Writer(out, compression=CompressionType.ZSTD)
@@ -193,12 +210,13 @@ def repair(path: str | Path) -> LogInfo:
                     record.data,
                 )
         assert writer is not None
+        original = str(path.stat().st_size)
+        writer.add_metadata(
+            REPAIR_NAME, {"original_bytes": original, "readable_bytes": str(readable)}
+        )
         writer.finish()
         out.flush()
         os.fsync(out.fileno())
-    os.replace(path, path.with_name(path.name + ".truncated"))
-    os.replace(tmp, path)
-    return scan(path)
 
 
 def info_or_repair(path: str | Path) -> tuple[LogInfo, LogInfo | None]:
