@@ -176,8 +176,15 @@ def test_plots_receive_points(op_page):
         lambda: (p := ub.plots(op_page)) and set(p) == PLOT_TITLES and min(p.values()) > 3 and p
     )
     assert got, ub.plots(op_page)
-    time.sleep(1.2)
-    later = ub.plots(op_page)
+    # Every chart keeps growing. A chart starts where all its series have data, so it shrinks
+    # once, when the fake's first 3 s without DTSE error and latency leave the window's start:
+    # an interval across that moment is tried again.
+    for _ in range(4):
+        time.sleep(1.2)
+        later = ub.plots(op_page)
+        if all(later[title] > got[title] for title in PLOT_TITLES):
+            break
+        got = later
     for title in PLOT_TITLES:
         assert later[title] > got[title], (title, got, later)
     # The fake reports no DTSE error and no latency for its first 3 s (NaN in the plot data):
