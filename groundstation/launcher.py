@@ -9,6 +9,13 @@ and on Ctrl-C, SIGTERM or SIGHUP (a lost terminal) or the end of a headless run 
 first, then stops the processes in reverse order. The one exception to the parent-death signal
 is the Tello guardian (drivers/tello/guardian.py), started before the driver: it must outlive a
 killed launcher; it does not use the bus and gets no bus identity.
+
+Restarts: the guardian and the Tello driver are restarted when they exit during a run (at most
+MAX_RESTARTS times each). A dead guardian is the loss of the last resort, not a reason to stop
+flying: the launcher says so, restarts it at once, and the executive warns and refuses takeoff
+while it is missing. A dead driver's drones are the guardian's (hover, land); the restarted driver
+adopts what still flies and reports what happened (drivers/tello/resync.py). Any other child
+exiting ends the run.
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ READY_TIMEOUT_S = 45.0
 LAND_TIMEOUT_S = 20.0
 STOP_TIMEOUT_S = 5.0
 GUARDIAN_EXIT_TIMEOUT_S = 15.0  # its bounded landing (give_up_s 10 s) and some margin
+MAX_RESTARTS = {"guardian": 5, "tello_driver": 3}  # per run; then: flight without / end the run
 PR_SET_PDEATHSIG = 1
 
 
@@ -94,9 +102,12 @@ class Child:
     ready_line: str = ""
     die_with_parent: bool = True  # False only for the guardian
     env: dict[str, str] | None = None  # its environment (its own bus identity, if any)
+    restarts: int = 0
+    given_up: bool = False  # exited more than MAX_RESTARTS times
 
     def start(self) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self.ready.clear()
         self.proc = subprocess.Popen(
             self.argv,
             stdin=subprocess.DEVNULL,
@@ -112,7 +123,7 @@ class Child:
 
     def _pump(self) -> None:
         assert self.proc is not None and self.proc.stdout is not None
-        with self.log_path.open("w") as log:
+        with self.log_path.open("a") as log:  # a restart adds to its log
             for line in self.proc.stdout:
                 log.write(line)
                 log.flush()
@@ -231,8 +242,11 @@ class LiveSystem:
                     role="sim",
                 )
             )
+        report = str(o.log_dir / "guardian-report.jsonl")  # what the guardian did, for the driver
         tello = ["--state-port", str(o.state_port), "--command-port", "0"]
+        tello += ["--guardian-report", report]
         guardian = ["--heartbeat", self.heartbeat_path, "--log", str(o.log_dir / "guardian.log")]
+        guardian += ["--report", report, "--supervised"]
         if o.dry_run:
             tello += ["--loopback-base", str(o.base_octet)]
             guardian += ["--loopback-base", str(o.base_octet)]
@@ -399,11 +413,17 @@ class LiveSystem:
         o = self.opts
         executive = next(c for c in self.children if c.name in ("executive", "identify"))
         deadline = None if o.timeout_s is None else time.monotonic() + o.timeout_s
+        seen = {c.name: time.time() for c in self.children}  # last seen running (wall)
         while not interrupted.is_set():
             if o.headless and not executive.alive():
                 return 0 if executive.proc.returncode == 0 else 1
             self._check_recorder()
-            dead = [c.name for c in self.children if not c.alive() and c.name != "recorder"]
+            dead = []
+            for c in self.children:
+                if c.alive():
+                    seen[c.name] = time.time()
+                elif c.name != "recorder" and not self._restart(c, seen[c.name]):
+                    dead.append(c.name)
             if dead:
                 _say(f"groundstation: error: process exited: {', '.join(dead)}", err=True)
                 return 1
@@ -413,6 +433,42 @@ class LiveSystem:
             interrupted.wait(0.2)
         _say("interrupted: landing every drone first")
         return 130
+
+    def _restart(self, child: Child, last_seen: float) -> bool:
+        """Restart the guardian or the driver after it exited; False: the run must end."""
+        if child.name not in MAX_RESTARTS:
+            return False
+        assert child.proc is not None
+        code = child.proc.returncode
+        if child.restarts >= MAX_RESTARTS[child.name]:
+            if not child.given_up:
+                child.given_up = True
+                _say(
+                    f"groundstation: error: {child.name} exited {child.restarts + 1} times "
+                    f"(status {code}); not restarted again (see {child.log_path})",
+                    err=True,
+                )
+            return child.name == "guardian"  # flying on without the last resort, as warned
+        child.restarts += 1
+        if child.name == "guardian":
+            _say(
+                f"groundstation: warning: the Tello guardian exited (status {code}): the last "
+                "resort is gone until it is back; restarting it",
+                err=True,
+            )
+        else:
+            _say(
+                f"groundstation: warning: the Tello driver exited (status {code}): the guardian "
+                "stops its drones; restarting the driver",
+                err=True,
+            )
+            argv = child.argv
+            if "--predecessor-exit" in argv:
+                i = argv.index("--predecessor-exit")
+                del argv[i : i + 2]
+            argv += ["--predecessor-exit", f"{last_seen:.3f}"]
+        child.start()
+        return True
 
     def _check_recorder(self) -> None:
         """The recorder is not on the flight path: its death is a warning, never a stop."""
@@ -441,9 +497,7 @@ class LiveSystem:
         guardian = next((c for c in self.children if c.name == "guardian"), None)
         if driver is not None and not driver.alive() and guardian is not None:
             _say("the Tello driver is gone: the guardian lands the drones")
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                assert guardian.proc is not None
-                guardian.proc.wait(GUARDIAN_EXIT_TIMEOUT_S)
+            guardian.stop()  # it exits once every drone it took over is down
             return
         req = bus.Requester(
             self.session,

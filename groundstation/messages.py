@@ -67,6 +67,8 @@ __all__ = [
     "DroneCommand",
     "DroneTelemetry",
     "ExecutiveState",
+    "GuardianStatus",
+    "Incident",
     "InvalidMessage",
     "LatencyHops",
     "LinkCounters",
@@ -309,6 +311,31 @@ class LatencyHops(msgspec.Struct, frozen=True, kw_only=True):
     """-> the rc datagram left the driver (waking its loop, the envelope, the send)."""
 
 
+GUARDIAN_STATES: Final = ("none", "ok", "gone", "stuck")
+GuardianStatus = Literal["none", "ok", "gone", "stuck"]
+"""The Tello guardian as the driver sees it: "none" (not configured), "ok" (its heartbeat is
+delivered), "gone" (nothing bound to its socket: dead), "stuck" (its queue stays full: hung)."""
+
+
+class Incident(msgspec.Struct, frozen=True, kw_only=True):
+    """A gap in one drone's command stream: who stopped the drone and how it ended."""
+
+    since_s: NonNeg | None = None
+    """Wall time the drone's last command went out before the gap, s since the Unix epoch
+    (None: unknown)."""
+    uncommanded_s: NonNeg | None = None
+    """From then until something commanded it again (a hover), s (None: unknown)."""
+    by: Literal["guardian", "driver"]
+    """Who stopped it: the guardian (the driver's rc stream had stopped), or the driver itself
+    (resumed after a stall, or restarted and found the drone flying)."""
+    cause: Text = ""
+    """Why the stream stopped, as far as the driver knows ("driver stalled 3.4 s", "driver
+    restarted", "rc not going out")."""
+    outcome: Text = ""
+    """What happened to the drone ("hovered, the driver took it back", "landed", "landing",
+    "hovered, re-synced: encircle", ...)."""
+
+
 class TargetRange(msgspec.Struct, frozen=True, kw_only=True):
     """Ranges from one drone to one target within one sample period (paper Sec. II-B)."""
 
@@ -421,9 +448,11 @@ class DroneTelemetry(Message, frozen=True, kw_only=True, tag="telemetry"):
     """Latency samples (mocap sample -> rc leaving) since the previous telemetry, ms."""
     latency_hops: Annotated[list[LatencyHops], msgspec.Meta(max_length=MAX_RANGE_SAMPLES)] = []
     """The same samples split by hop, for setpoints that carry their frame's stamps."""
-    incident: Text = ""
-    """The latest gap in this drone's command stream the driver noticed (e.g. its own stall, or
-    found flying at start), with how long the drone went uncommanded; "" none."""
+    incident: Incident | None = None
+    """The latest gap in this drone's command stream (its own stall, a guardian takeover, or
+    found flying at start), with how long the drone went uncommanded; None: none so far."""
+    guardian: GuardianStatus = "none"
+    """The driver's last-resort guardian process (drivers/tello/guardian.py)."""
     counters: LinkCounters = LinkCounters()
     setpoints: SetpointCounters = SetpointCounters()
     """The driver's envelope clamps and refusals and its dropped setpoints."""

@@ -15,10 +15,17 @@ loop. No bus: nothing here depends on Zenoh.
 It is started by the launcher without the parent-death signal and in its own session, so it
 outlives the launcher; it exits by itself when the driver said goodbye with nothing flying, when
 every drone it took over is down (or given up), or when no heartbeat came for `orphan_exit_s`
-with nothing flying. SIGTERM/SIGINT: exit as soon as no drone needs it.
+with nothing flying. With `--supervised` (the launcher) it does so only once the launcher is gone
+(a restarted driver needs it again). SIGTERM/SIGINT: exit as soon as no drone needs it.
 
 Wire format (ASCII, one datagram): `hb <seq> [<drone>:<1|0> ...]` (flying drones; 1 = its rc
 went out this tick) and `bye [<drone> ...]` (the driver exits; drones it leaves flying).
+
+What it did (`--report FILE`): one JSON line per event, appended, so a restarted guardian adds to
+the file and a reader never sees a half-written record: `{"drone", "event": "hover" | "land" |
+"released" | "down", "at", "since", "uncommanded_s", "how"}` (wall times, s). The driver reads it
+(`GuardianReport`) and puts each takeover in its telemetry, which the executive turns into a
+warning and a report entry: the guardian itself never touches the bus.
 """
 
 from __future__ import annotations
@@ -26,6 +33,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import enum
+import errno
+import json
 import logging
 import math
 import os
@@ -234,7 +243,113 @@ class Guardian:
             t.landed_after_s, t.how = now - w.taken_over_at, how
 
 
+# ---- what it did: the report file (written here, read by the driver) ------------------------
+REPORT_EVENTS = ("hover", "land", "released", "down")
+
+
+@dataclass
+class TakeoverRecord:
+    """One takeover of one drone, folded from the report file's lines."""
+
+    drone: str
+    since_s: float  # wall time of the driver's last rc before it (its last heartbeat)
+    uncommanded_s: float  # from then to the guardian's first command (hover, or hover + land)
+    at_s: float  # wall time of that first command
+    outcome: str = "hovering"  # "hovering", "released", "landing", "landed", "gave up landing"
+
+    @property
+    def landing(self) -> bool:
+        return self.outcome == "landing"
+
+
+def parse_report_line(line: str, drones: Iterable[str]) -> dict | None:
+    """One validated report line, or None (a partial or foreign line). Never raises."""
+    try:
+        rec = json.loads(line)
+    except ValueError:
+        return None
+    if not isinstance(rec, dict) or rec.get("drone") not in set(drones):
+        return None
+    if rec.get("event") not in REPORT_EVENTS:
+        return None
+    for key in ("at", "since", "uncommanded_s"):
+        v = rec.get(key)
+        if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
+            return None
+    return rec
+
+
+def fold_report(records: dict[tuple[str, float], TakeoverRecord], rec: dict) -> TakeoverRecord:
+    """Apply one parsed line to the records (keyed by drone and `since`); the record it changed."""
+    key = (rec["drone"], round(float(rec["since"]), 3))
+    t = records.get(key)
+    if t is None:
+        t = records[key] = TakeoverRecord(
+            rec["drone"], float(rec["since"]), float(rec["uncommanded_s"]), float(rec["at"])
+        )
+    event = rec["event"]
+    if event == "land":
+        t.outcome = "landing"
+    elif event == "released":
+        t.outcome = "released"
+    elif event == "down":
+        t.outcome = "gave up landing" if rec.get("how") == "gave up" else "landed"
+    return t
+
+
+class GuardianReport:
+    """The driver's reader of the guardian's report file: `poll()` returns the takeovers that
+    changed since the last call (new lines only; a missing file is an empty report)."""
+
+    def __init__(self, path: str, drones: Iterable[str]) -> None:
+        self.path = path
+        self.drones = list(drones)
+        self.records: dict[tuple[str, float], TakeoverRecord] = {}
+        self._offset = 0
+        self._partial = b""
+        self.bad_lines = 0
+
+    def poll(self) -> list[TakeoverRecord]:
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self._offset)
+                data = f.read(1 << 20)
+        except OSError:
+            return []
+        self._offset += len(data)
+        lines = (self._partial + data).split(b"\n")
+        self._partial = lines.pop()  # an unfinished last line waits for its end
+        changed: dict[int, TakeoverRecord] = {}
+        for raw in lines:
+            rec = parse_report_line(raw.decode("utf-8", "replace"), self.drones)
+            if rec is None:
+                self.bad_lines += 1
+                continue
+            t = fold_report(self.records, rec)
+            changed[id(t)] = t
+        return list(changed.values())
+
+    def latest(self, drone: str, since_s: float) -> TakeoverRecord | None:
+        """The newest takeover of `drone` whose last rc was at or after `since_s` (wall)."""
+        mine = [t for t in self.records.values() if t.drone == drone and t.since_s >= since_s]
+        return max(mine, key=lambda t: t.since_s, default=None)
+
+
 # ---- the driver's side ---------------------------------------------------------------------
+STUCK_AFTER_S = 1.0  # its queue full this long: the guardian is hung, not just busy
+
+
+def guardian_status(error: int | None, failing_since: float | None, now: float) -> str:
+    """The guardian as the driver sees it (a `GuardianStatus`) from the last send's errno (None:
+    delivered) and since when sends have failed: nobody bound to the socket is a dead guardian at
+    once; a full queue only once it stays full STUCK_AFTER_S (a busy guardian catches up)."""
+    if error is None or failing_since is None:
+        return "ok"
+    if error in (errno.EAGAIN, errno.ENOBUFS):
+        return "stuck" if now - failing_since >= STUCK_AFTER_S else "ok"
+    return "gone"
+
+
 @dataclass
 class HeartbeatSender:
     """The driver's end: one datagram per rc tick to the guardian's socket; never raises."""
@@ -242,7 +357,15 @@ class HeartbeatSender:
     path: str
     seq: int = 0
     failures: int = 0
+    clock: Callable[[], float] = time.monotonic
     _sock: socket.socket | None = field(default=None, repr=False)
+    _error: int | None = field(default=None, repr=False)
+    _failing_since: float | None = field(default=None, repr=False)
+
+    @property
+    def status(self) -> str:
+        """ "ok", "gone" or "stuck" (see `guardian_status`)."""
+        return guardian_status(self._error, self._failing_since, self.clock())
 
     def __post_init__(self) -> None:
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -267,8 +390,14 @@ class HeartbeatSender:
             self._sock.sendto(data, self.path)
         except OSError as exc:  # no guardian (yet), or its queue is full: never block the loop
             self.failures += 1
-            if self.failures == 1:
+            if self._error is None:
                 log.warning("guardian heartbeat not delivered to %s: %s", self.path, exc)
+                self._failing_since = self.clock()
+            self._error = exc.errno or errno.EIO
+            return
+        if self._error is not None:
+            log.warning("guardian heartbeat delivered again to %s", self.path)
+        self._error = self._failing_since = None
 
 
 # ---- the process ---------------------------------------------------------------------------
@@ -283,8 +412,13 @@ class GuardianProcess:
         drone_port: int = 8889,
         times: GuardianTimes | None = None,
         tick_s: float = 0.02,
+        report_path: str | None = None,
+        supervised: bool = False,
     ) -> None:
         self.addresses = dict(addresses)
+        self.report_path = report_path
+        self.parent = os.getppid() if supervised else None  # while it lives, stay
+        self._since: dict[str, float] = {}  # drone -> wall time of the last rc, per takeover
         self.by_ip = {ip: d for d, ip in addresses.items()}
         self.path = heartbeat_path
         self.drone_port = drone_port
@@ -317,15 +451,17 @@ class GuardianProcess:
         sel.register(self.cmd_sock, selectors.EVENT_READ, "cmd")
         try:
             while True:
+                before = {d: w.mode for d, w in self.logic.drones.items()}  # replies count too
                 for key, _ in sel.select(self.tick_s):
                     self._read(key.fileobj, key.data)  # type: ignore[arg-type]
                 now = time.monotonic()
-                before = {d: w.mode for d, w in self.logic.drones.items()}
                 for drone, command in self.logic.step(now):
                     self._send(drone, command)
                 self._log_changes(before)
                 self.logic.stop_requested = self.logic.stop_requested or stop_requested()
-                if self.logic.finished(now):
+                if self.logic.finished(now) and (
+                    self.logic.stop_requested or self.parent is None or os.getppid() != self.parent
+                ):
                     return
         finally:
             sel.close()
@@ -367,18 +503,50 @@ class GuardianProcess:
 
     def _log_changes(self, before: Mapping[str, Mode]) -> None:
         for drone, w in self.logic.drones.items():
-            if w.mode is before[drone]:
+            was = before[drone]
+            if w.mode is was:
                 continue
             t = self.logic.takeovers.get(drone)
+            if w.mode in (Mode.HELD, Mode.LANDING) and was is Mode.DRIVEN and t is not None:
+                now = time.monotonic()  # a new takeover: when the driver's last rc went out
+                self._since[drone] = time.time() - (now - w.last_ok_at)
             if w.mode is Mode.HELD:
                 log.warning("%s: no rc from the driver for %.2f s: hover", drone, t.uncommanded_s)
+                self._report(drone, "hover", t)
             elif w.mode is Mode.LANDING:
                 log.warning("%s: driver still silent: land", drone)
+                self._report(drone, "land", t)
             elif w.mode is Mode.DOWN and t is not None:
                 after = t.landed_after_s
                 log.warning("%s: down (%s) %.1f s after the takeover", drone, t.how, after)
-            elif w.mode is Mode.DRIVEN and before[drone] is Mode.HELD:
+                self._report(drone, "down", t)
+            elif w.mode is Mode.DRIVEN and was is Mode.HELD:
                 log.warning("%s: the driver's rc is back: standing by", drone)
+                self._report(drone, "released", t)
+
+    def _report(self, drone: str, event: str, t: Takeover | None) -> None:
+        """Append one line to the report file (and say it on stdout, for the launcher)."""
+        if t is None or drone not in self._since:
+            return
+        line = json.dumps(
+            {
+                "drone": drone,
+                "event": event,
+                "at": round(time.time(), 3),
+                "since": round(self._since[drone], 3),
+                "uncommanded_s": round(t.uncommanded_s, 3),
+                "how": t.how,
+            }
+        )
+        with contextlib.suppress(OSError):  # stdout may be gone (launcher killed)
+            print(f"guardian {event}: {drone} (uncommanded {t.uncommanded_s:.2f} s)", flush=True)
+        if self.report_path is None:
+            return
+        try:
+            with open(self.report_path, "a") as f:
+                f.write(line + "\n")
+        except OSError as exc:
+            log.warning("report %s not written: %s", self.report_path, exc)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -389,6 +557,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--loopback-base", type=int, help="dry run: drone i at 127.0.0.(BASE+i)")
     p.add_argument("--drone-port", type=int, default=8889)
     p.add_argument("--log", help="log file (default stderr)")
+    p.add_argument("--report", help="append what it did here (JSON lines, read by the driver)")
+    p.add_argument(
+        "--supervised",
+        action="store_true",
+        help="stay while the process that started it (the launcher) runs; exit on SIGTERM",
+    )
     args, _unknown = p.parse_known_args(argv)  # the launcher's common flags are not ours
     logging.basicConfig(
         level=logging.INFO,
@@ -402,7 +576,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         mission = load_scenario(args.mission, args.set)
         addresses = drone_addresses(mission, args.loopback_base)
-        proc = GuardianProcess(addresses, args.heartbeat, drone_port=args.drone_port)
+        proc = GuardianProcess(
+            addresses,
+            args.heartbeat,
+            drone_port=args.drone_port,
+            report_path=args.report,
+            supervised=args.supervised,
+        )
     except (GroundStationError, OSError) as exc:
         log.error("error: %s", exc)
         print(f"guardian: error: {exc}", file=sys.stderr)

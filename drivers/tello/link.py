@@ -229,6 +229,11 @@ class TelloState:
         return 0.5 * (self.temp_low_c + self.temp_high_c)
 
 
+def on_the_ground(st: TelloState) -> bool:
+    """The drone's own state shows it on the ground: height <= 0.1 m and ToF <= 0.3 m."""
+    return st.height_m <= 0.1 and (st.tof_m is None or st.tof_m <= 0.3)
+
+
 def parse_state_packet(data: bytes, received_at: float) -> TelloState | None:
     """Validate and convert one state datagram; None if malformed."""
     fields = parse_state_fields(data)
@@ -627,6 +632,12 @@ class TelloFleetLink:
         with d.cond:
             return d.flying
 
+    def adopt(self, drone_id: str) -> None:
+        """Take a drone found airborne (a restarted driver) as flying: kept alive, rc accepted."""
+        d = self._drone(drone_id)
+        with d.cond:
+            d.flying = True
+
     # ---- requests ----------------------------------------------------------------------------
     def connect(self, drone_id: str) -> None:
         """Enter SDK mode (`command`); returns on `ok`."""
@@ -666,12 +677,7 @@ class TelloFleetLink:
     def _wait_grounded(self, d: _Drone, timeout_s: float) -> bool:
         def grounded() -> bool:
             st = d.state
-            return (
-                st is not None
-                and self._clock() - st.received_at < 0.5
-                and st.height_m <= 0.1
-                and (st.tof_m is None or st.tof_m <= 0.3)
-            )
+            return st is not None and self._clock() - st.received_at < 0.5 and on_the_ground(st)
 
         with d.cond:
             return d.cond.wait_for(grounded, timeout_s)

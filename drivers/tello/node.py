@@ -19,9 +19,13 @@
   itself, naming the flying drones and whether each one's rc went out (see
   drivers/tello/guardian.py); none while the receive thread is dead (the driver is blind).
 * Asked to stop (SIGTERM/SIGINT) while drones fly: hover and land them (bounded), then exit.
-* A stall of this loop longer than the guardian's land threshold (SIGSTOP, a hang): the guardian
-  has landed the drones; on resuming the driver re-syncs (lands what it still believes flying)
-  and reports the gap in telemetry (`incident`), which the executive turns into a warning.
+* Taking drones back (drivers/tello/resync.py): a driver started while drones fly (restarted
+  after a crash) adopts every drone whose state shows it airborne; a driver resumed after a stall
+  of its loop takes back the drones it flies. Either way a drone the guardian is landing is left
+  to land, any other is hovered at once and held until the executive's phase says resume or land.
+  The guardian's report (`--guardian-report`) tells what it did; each gap goes into telemetry
+  (`incident`: which drone, since when, how long uncommanded, who stopped it, the outcome) and the
+  guardian's health into `guardian`; the executive turns both into warnings and the report.
 """
 
 from __future__ import annotations
@@ -36,12 +40,14 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import msgspec
 import numpy as np
 
 from drivers.tello.envelope import DroneEnvelope, EnvelopeLimits
-from drivers.tello.guardian import GuardianTimes, HeartbeatSender
+from drivers.tello.guardian import GuardianReport, GuardianTimes, HeartbeatSender, TakeoverRecord
 from drivers.tello.intake import SetpointGate
-from drivers.tello.link import TelloFleetLink, drone_addresses
+from drivers.tello.link import TelloFleetLink, drone_addresses, on_the_ground
+from drivers.tello.resync import PHASE_FRESH_S, guardian_incident, resync_action
 from drivers.tello.video_ports import video_streams
 from drivers.tello.watchdog import SetpointWatchdog
 from groundstation import bus, keys
@@ -58,6 +64,8 @@ LOST_AFTER_S = 1.0  # older than this: link "lost"
 LATENCY_WINDOW = 400
 STOP_LAND_TIMEOUT_S = 8.0  # asked to stop: wait this long for flying drones to land
 ENVELOPE_LOG_S = 5.0  # at most one envelope log line per drone this often
+ADOPT_WAIT_S = 0.5  # at start: wait this long for the drones' state (10 Hz) to find the airborne
+RECENT_TAKEOVER_S = 15.0  # a guardian takeover older than this at start is over (Tello auto-land)
 
 
 @dataclass
@@ -76,7 +84,8 @@ class _DroneRuntime:
     new_latency_ms: list[float] = field(default_factory=list)
     new_hops: list[m.LatencyHops] = field(default_factory=list)
     token: object | None = None
-    incident: str = ""
+    incident: m.Incident | None = None
+    held_since: float | None = None  # monotonic: hovered, waiting for the executive (re-sync)
     envelope: DroneEnvelope | None = None
     pose: tuple[float, float, float] | None = None  # newest unoccluded mocap position, world m
     pose_at: float | None = None  # monotonic receipt time
@@ -102,6 +111,8 @@ class TelloDriverNode:
         heartbeat: HeartbeatSender | None = None,
         guardian_times: GuardianTimes | None = None,
         video_ports: dict[str, int] | None = None,
+        guardian_report: GuardianReport | None = None,
+        predecessor_exit_s: float | None = None,
     ) -> None:
         self.mission = mission
         self.fleet = fleet
@@ -127,6 +138,13 @@ class TelloDriverNode:
         self.heartbeat = heartbeat
         self.guardian_times = guardian_times or GuardianTimes()
         self.video_ports = video_ports or {}  # drone -> host video port (video on)
+        self.guardian_report = guardian_report
+        self.predecessor_exit_s = predecessor_exit_s  # wall: the driver before this one exited
+        self.started_wall = time.time()
+        self._causes: dict[tuple[str, float], str] = {}  # guardian takeover -> why, as known here
+        self._stalls: list[tuple[float, float]] = []  # (wall start, gap s) of this loop's stalls
+        self._exec_phase: tuple[float, str] | None = None  # (monotonic receipt, phase)
+        self._exec_sub = None
 
     # ---- bus wiring ----------------------------------------------------------------------
     def start(self) -> None:
@@ -155,7 +173,13 @@ class TelloDriverNode:
             bus.subscribe(s, keys.sensing(self.fleet), m.SensingFrame, self._on_frame)
         )
 
+    def _on_exec_state(self, st: m.ExecutiveState) -> None:
+        with self.lock:
+            self._exec_phase = (time.monotonic(), st.phase)
+
     def close(self) -> None:
+        if self._exec_sub is not None:
+            self._exec_sub.close()
         for sub in self._subs:
             sub.close()
         for server in self._servers:
@@ -296,13 +320,17 @@ class TelloDriverNode:
             with self.lock:
                 if rt.landing:
                     continue
-                if fresh_only and rt.fresh_stamp is None:
+                if fresh_only and (rt.fresh_stamp is None or rt.held_since is not None):
                     continue
                 if not fresh_only and rt.rc_times and now - rt.rc_times[-1] < 0.6 * self.rc_period:
                     continue
+                held_since = rt.held_since
                 sp, sp_at, stamp = rt.setpoint, rt.setpoint_at, rt.fresh_stamp
                 received_at = rt.received_at
                 rt.fresh_stamp = None
+            if held_since is not None:
+                self._tick_held(drone, rt, now, held_since)
+                continue
             action = self.watchdog.action(now, sp_at)
             try:
                 if action == "land":
@@ -364,6 +392,7 @@ class TelloDriverNode:
                 log.exception("rc on arrival failed")
 
     def publish_telemetry(self, now: float) -> None:
+        self._poll_guardian()
         for drone, rt in self.drones.items():
             self.serve_fresh()  # between drones: fresh setpoints never wait for telemetry
             st = self.link.state(drone)
@@ -409,6 +438,7 @@ class TelloDriverNode:
                     latency_samples_ms=new,
                     latency_hops=hops,
                     incident=rt.incident,
+                    guardian=self.heartbeat.status if self.heartbeat is not None else "none",
                     setpoints=counts,
                 )
             )
@@ -449,20 +479,158 @@ class TelloDriverNode:
     def flying_drones(self) -> list[str]:
         return [d for d in self.drones if self.link.is_flying(d)]
 
+    # ---- taking drones back (drivers/tello/resync.py) ------------------------------------
+    def adopt_at_start(self) -> None:
+        """Started while drones fly (a restart after a crash): adopt every drone whose state
+        shows it airborne. Waits at most ADOPT_WAIT_S for the drones' state packets."""
+        self._poll_guardian()
+        recent = self.started_wall - RECENT_TAKEOVER_S
+        pending = set(self.drones)
+        deadline = time.monotonic() + ADOPT_WAIT_S
+        while pending and time.monotonic() < deadline:
+            for drone in sorted(pending):
+                st = self.link.state(drone)
+                if st is None:
+                    continue
+                pending.discard(drone)
+                if not on_the_ground(st):
+                    self._adopt(drone, recent)
+            if pending:
+                time.sleep(0.01)
+
+    def _adopt(self, drone: str, recent_wall: float) -> None:
+        self.link.adopt(drone)
+        report = self.guardian_report
+        rec = None if report is None else report.latest(drone, recent_wall)
+        if rec is not None and rec.landing:
+            log.warning("%s: found airborne at start, the guardian is landing it", drone)
+            self._land_in_background(drone, "found airborne, the guardian is landing it")
+            return
+        since = self.predecessor_exit_s
+        uncommanded = None if since is None else max(0.0, time.time() - since)
+        self._hold(drone, time.monotonic())
+        with self.lock:
+            self.drones[drone].incident = m.Incident(
+                since_s=since,
+                uncommanded_s=uncommanded,
+                by="driver",
+                cause="driver restarted",
+                outcome="hovered it, re-syncing",
+            )
+        log.warning("%s: found airborne at start: hover, then re-sync with the executive", drone)
+
     def _resync_after_stall(self, gap_s: float) -> None:
-        """This loop did not run for gap_s: every flying drone went uncommanded that long."""
+        """This loop did not run for gap_s: every flying drone went uncommanded that long, unless
+        the guardian stepped in. Called before any rc goes out."""
         flying = self.flying_drones()
         if not flying:
             return
-        landed = self.heartbeat is not None and gap_s >= self.guardian_times.land_after_s
-        what = "the guardian landed it; re-syncing" if landed else "resumed"
+        start = time.time() - gap_s
+        self._stalls.append((start, gap_s))
+        self._poll_guardian()
         for drone in flying:
-            text = f"uncommanded {gap_s:.1f} s (driver stalled): {what}"
+            rec = None
+            if self.guardian_report is not None:
+                rec = self.guardian_report.latest(drone, start - 0.5)
+            if rec is not None:  # the guardian's record says what happened; it is reported
+                log.warning("%s: driver stalled %.1f s: the guardian %s", drone, gap_s, rec.outcome)
+                if rec.outcome != "hovering" and rec.outcome != "released":
+                    self._land_in_background(drone, "driver stalled, the guardian took over")
+                continue
+            if (
+                self.heartbeat is not None
+                and self.guardian_report is None
+                and gap_s >= self.guardian_times.land_after_s
+            ):  # no record to read: the guardian has landed it
+                outcome = "landed it (the guardian took over)"
+                self._land_in_background(drone, "driver stalled, the guardian took over")
+            else:
+                outcome = "hovered it, re-syncing"
+                self._hold(drone, time.monotonic())
             with self.lock:
-                self.drones[drone].incident = text
-            log.warning("%s: %s", drone, text)
-            if landed:
-                self._land_in_background(drone, "driver stalled, guardian took over")
+                self.drones[drone].incident = m.Incident(
+                    since_s=start,
+                    uncommanded_s=gap_s,
+                    by="driver",
+                    cause=f"driver stalled {gap_s:.1f} s",
+                    outcome=outcome,
+                )
+            log.warning("%s: uncommanded %.1f s (driver stalled): %s", drone, gap_s, outcome)
+
+    def _hold(self, drone: str, now: float) -> None:
+        """Hover a drone at once and hold it until the executive's phase says what to do."""
+        if self._exec_sub is None:
+            self._exec_sub = bus.subscribe(
+                self.session, keys.exec_state(self.fleet), m.ExecutiveState, self._on_exec_state
+            )
+        rt = self.drones[drone]
+        try:
+            self.link.send_rc(drone, 0, 0, 0, 0)
+        except LinkError as exc:
+            log.warning("%s: hover not sent: %s", drone, exc)
+        with self.lock:
+            rt.held_since = now
+            rt.rc_times.append(now)
+            rt.setpoint, rt.fresh_stamp, rt.failsafe = None, None, "hover: re-sync"
+
+    def _tick_held(self, drone: str, rt: _DroneRuntime, now: float, held_since: float) -> None:
+        with self.lock:
+            got = self._exec_phase
+        phase = got[1] if got is not None and now - got[0] <= PHASE_FRESH_S else None
+        action = resync_action(phase, now - held_since)
+        if action != "land":
+            try:
+                self.link.send_rc(drone, 0, 0, 0, 0)
+            except LinkError as exc:
+                log.warning("%s: hover not sent: %s", drone, exc)
+        with self.lock:
+            rt.rc_times.append(now)
+            if action == "hold":
+                return
+            rt.held_since = None
+            rt.failsafe = ""
+            if action == "resume":  # the executive's setpoints (or land) from here on; the
+                rt.setpoint, rt.setpoint_at = None, now  # watchdog lands it without any
+            inc = rt.incident
+            outcome = (
+                f"hovered it, re-synced ({phase})"
+                if action == "resume"
+                else (f"hovered it, then landed it (mission {phase or 'silent'})")
+            )
+            if inc is not None and inc.by == "driver":
+                rt.incident = msgspec.structs.replace(inc, outcome=outcome)
+        log.warning("%s: re-sync: %s", drone, outcome)
+        if action == "land":
+            self._land_in_background(drone, f"re-sync: mission {phase or 'silent'}")
+
+    def _poll_guardian(self) -> None:
+        """New lines of the guardian's report: each takeover becomes the drone's incident; a
+        drone the guardian is landing is landed here too (its decision is final)."""
+        if self.guardian_report is None:
+            return
+        for rec in self.guardian_report.poll():
+            rt = self.drones.get(rec.drone)
+            if rt is None:
+                continue
+            key = (rec.drone, rec.since_s)
+            cause = self._causes.setdefault(key, self._cause_of(rec))
+            inc = guardian_incident(rec, cause)
+            with self.lock:
+                cur = rt.incident
+                if cur is None or cur.since_s is None or rec.since_s >= cur.since_s - 0.5:
+                    rt.incident = inc
+                join = rec.landing and not rt.landing
+            if join and self.link.is_flying(rec.drone):
+                self._land_in_background(rec.drone, "the guardian is landing it")
+
+    def _cause_of(self, rec: TakeoverRecord) -> str:
+        """Why the rc stream stopped before this takeover, as far as this driver knows."""
+        if rec.since_s < self.started_wall:
+            return "driver restarted"
+        for start, gap in reversed(self._stalls):
+            if start - 0.5 <= rec.since_s <= start + gap:
+                return f"driver stalled {gap:.1f} s"
+        return "rc not going out"
 
     def _land_before_exit(self, now: float) -> None:
         for drone in self.flying_drones():
@@ -479,6 +647,7 @@ class TelloDriverNode:
     def run(self, stop: threading.Event) -> None:
         """Fresh setpoints at once; rc at its fixed rate and telemetry at its rate otherwise,
         paced on absolute deadlines. Once `stop` is set: land what flies (bounded), then exit."""
+        self.adopt_at_start()
         next_rc = next_tm = last_pass = time.monotonic()
         stop_deadline = None
         while True:
@@ -546,6 +715,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--rc-rate-hz", type=float, default=20.0)
     p.add_argument("--stick-per-mps", type=float, default=100.0, help="rc units per m/s")
     p.add_argument("--heartbeat", help="the guardian's unix socket (one datagram per rc tick)")
+    p.add_argument("--guardian-report", help="the guardian's report file (what it did), to read")
+    p.add_argument(
+        "--predecessor-exit",
+        type=float,
+        metavar="WALL_S",
+        help="a restart: the driver before this one was last seen running then (s since epoch)",
+    )
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s tello_driver %(message)s")
     stop = stop_on_signals()
@@ -572,6 +748,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "stick_per_mps": args.stick_per_mps,
                 },
                 heartbeat=HeartbeatSender(args.heartbeat) if args.heartbeat else None,
+                guardian_report=GuardianReport(args.guardian_report, addresses)
+                if args.guardian_report
+                else None,
+                predecessor_exit_s=args.predecessor_exit,
             )
             node.start()
             try:

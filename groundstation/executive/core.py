@@ -15,9 +15,11 @@ work in every phase.
 from __future__ import annotations
 
 import collections
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from groundstation import messages as m
@@ -29,6 +31,7 @@ from groundstation.pipeline import EncirclementPipeline
 from groundstation.scenario import Scenario
 
 RESEND_S = 1.0  # failsafe land / emergency re-sent this often until acknowledged
+GUARDIAN_DOWN = ("gone", "stuck")  # the driver's last resort is not there
 TRUTH_WINDOW_S = 0.5  # a target pose older than this is not the truth any more
 
 
@@ -129,6 +132,10 @@ class ExecutiveCore:
         self._inputs: list[m.InputUsed] = []  # applied since the last tick
         self._inputs_dropped = 0
         self._to_record: float | None = None  # dt of an encirclement step not yet recorded
+        # gaps in drones' command streams, as the driver reported them: (drone, since, by) ->
+        # (drone, newest version); and the driver's guardian as last reported
+        self.incidents: dict[tuple[str, float | None, str], tuple[str, m.Incident]] = {}
+        self.guardian = "none"
 
     # ---- inputs ------------------------------------------------------------------------------
     def on_frame(self, frame: m.SensingFrame, now: float) -> None:
@@ -145,9 +152,21 @@ class ExecutiveCore:
                 self.inputs.target_truth[pose.body] = (now, _FromFrame(pose, *header))
 
     def on_telemetry(self, tm: m.DroneTelemetry, now: float) -> None:
-        prev = self.inputs.telemetry.get(tm.drone)
-        if tm.incident and (prev is None or prev[1].incident != tm.incident):
-            self._warn(f"{tm.drone}: {tm.incident}")  # a gap in its command stream
+        inc = tm.incident
+        if inc is not None:  # a gap in its command stream: warned once, its newest outcome kept
+            key = (tm.drone, None if inc.since_s is None else round(inc.since_s, 2), inc.by)
+            if key not in self.incidents:
+                self._warn(incident_text(tm.drone, inc))
+            self.incidents[key] = (tm.drone, inc)
+        if tm.guardian != self.guardian:
+            if tm.guardian in GUARDIAN_DOWN:
+                self._warn(
+                    f"Tello guardian {tm.guardian}: the last resort is missing, a dead driver "
+                    "would leave the drones flying"
+                )
+            elif self.guardian in GUARDIAN_DOWN:
+                self._warn(f"Tello guardian back ({tm.guardian})")
+            self.guardian = tm.guardian
         self.inputs.telemetry[tm.drone] = (now, tm)
         self._applied("telemetry", tm.drone, now, tm)
         if self.phase == "encircle":
@@ -385,6 +404,8 @@ class ExecutiveCore:
         sf = self.safety
         fence = self.mission.geofence()
         failed = []
+        if self.guardian in GUARDIAN_DOWN:  # no takeoff without the last resort
+            failed.append(f"Tello guardian {self.guardian}")
         for i, d in enumerate(self.drone_ids):
             item = self.inputs.telemetry.get(d)
             if item is None or now - item[0] > sf.link_lost_s:
@@ -625,8 +646,20 @@ class ExecutiveCore:
             "final_phase": self.phase,
             "preflight_failures": list(self.preflight_failures),
             "taken_out": dict(self.grounded),
+            "incidents": [
+                {"drone": d, **msgspec.structs.asdict(inc)} for d, inc in self.incidents.values()
+            ],
             "warnings": list(self.warnings),
         }
+
+
+def incident_text(drone: str, inc: m.Incident) -> str:
+    """One warning: which drone, when, how long uncommanded, why, who stopped it, the outcome."""
+    how_long = "?" if inc.uncommanded_s is None else f"{inc.uncommanded_s:.2f} s"
+    at = None if inc.since_s is None else time.gmtime(inc.since_s)
+    when = "" if at is None else time.strftime(" at %H:%M:%S UTC", at)
+    cause = f" ({inc.cause})" if inc.cause else ""
+    return f"{drone}: uncommanded {how_long}{when}{cause}; the {inc.by} {inc.outcome}"
 
 
 def _opt(arr: np.ndarray | None, j: int) -> float | None:

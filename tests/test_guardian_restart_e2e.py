@@ -1,0 +1,105 @@
+"""After the guardian or the driver dies, the launcher restarts it (issue 13).
+
+On the real dry run (`groundstation demo --headless`), judged on the sim backend's ground truth
+as in tests/test_guardian_e2e.py:
+
+- the guardian killed mid-flight (several times): the flight goes on untouched, the operator is
+  told at once (executive warning, launcher line) and the guardian is back; then a driver kill is
+  still caught by the restarted guardian, the restarted driver reports the takeover (UI warnings
+  and the run report);
+- the guardian and the driver killed together (no last resort left): the restarted driver finds
+  the drones flying, hovers them and re-syncs with the executive, which lands them (it took them
+  out when their link was lost), and reports how long they went uncommanded.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+from helpers.demo_harness import DemoRun
+from test_failsafes_e2e import encircling_for
+from test_guardian_e2e import check, moment, running, stop_times
+
+# The guardian and driver both gone: nothing commands the drones until the launcher's restarted
+# driver is up (its Python start, the bus, the one-driver check) and hovers them. Measured worst
+# over 5 kill moments on the shared 2-core machine: see README (Driver or launcher gone).
+RESTART_HOVER_S = 6.0
+RESTART_GROUND_S = 10.0
+
+
+def count(run: DemoRun, *words: str) -> int:
+    return sum(all(w in text for w in words) for text in run.state.warnings)
+
+
+def test_guardian_kill_9_flight_goes_on_warned_restarted_and_still_catches_a_driver_kill(tmp_path):
+    with DemoRun(tmp_path, duration_s=25, base_octet=238) as run:
+        encircling_for(run, 1.0)
+        rng = np.random.default_rng(13)
+        with run.lock:
+            landings = {d.drone: d.landings for d in run.truth.drones}
+            since = len(run.truth_log)
+        warned, back = [], []
+        for k in range(3):
+            time.sleep(float(rng.uniform(0.5, 2.0)))  # a seeded kill moment
+            old = run.child_pid("drivers.tello.guardian")
+            t0 = time.monotonic()
+            os.kill(old, signal.SIGKILL)
+            got = run.wait_for(lambda r, k=k: count(r, "Tello guardian gone") > k, 3.0)
+            assert got is not None, run.state.warnings
+            warned.append(time.monotonic() - t0)
+            got = run.wait_for(lambda r, k=k: count(r, "Tello guardian back") > k, 5.0)
+            assert got is not None, run.state.warnings
+            back.append(time.monotonic() - t0)
+            assert not running(old) and run.child_pid("drivers.tello.guardian") != old
+        print(f"guardian kill -9: warned after {max(warned):.2f} s, back after {max(back):.2f} s")
+        with run.lock:
+            window = [t for _, t in run.truth_log[since:]]
+        for t in window:  # the flight went on: every drone flying, its rc stream unbroken
+            assert all(d.phase == "flying" and d.since_command_s < 0.3 for d in t.drones), t
+        assert {d.drone: d.landings for d in window[-1].drones} == landings
+        assert not (run.log_dir / "guardian-report.jsonl").exists()  # it never stepped in
+
+        t = time.time()  # the restarted guardian does its job
+        os.kill(run.child_pid("drivers.tello"), signal.SIGKILL)
+        check(stop_times(run, t), "driver kill -9 after guardian restarts")
+        seen = run.wait_for(lambda r: count(r, "driver restarted", "the guardian") >= 4, 15.0)
+        assert seen is not None, run.state.warnings
+        report = run.finish()
+    assert run.output.count("the Tello guardian exited") == 3, run.output
+    assert "the Tello driver exited" in run.output, run.output
+    assert report is not None
+    by_guardian = [i for i in report["incidents"] if i["by"] == "guardian"]
+    assert sorted(i["drone"] for i in by_guardian) == ["tello1", "tello2", "tello3", "tello4"]
+    for inc in by_guardian:
+        assert inc["cause"] == "driver restarted" and inc["outcome"] == "hovered and landed it"
+        assert 0.2 <= inc["uncommanded_s"] <= 0.5 and abs(inc["since_s"] - t) < 1.0, inc
+
+
+def test_driver_and_guardian_kill_9_the_restarted_driver_hovers_and_resyncs(tmp_path):
+    with DemoRun(tmp_path, duration_s=25, base_octet=240) as run:
+        encircling_for(run, moment(int(os.environ.get("GS_KILL_SEED", "11"))))
+        t = time.time()
+        os.kill(run.child_pid("drivers.tello.guardian"), signal.SIGKILL)
+        os.kill(run.child_pid("drivers.tello"), signal.SIGKILL)
+        times = stop_times(run, t, timeout_s=25.0)
+        worst_h = max(h for h, _ in times.values())
+        worst_g = max(g for _, g in times.values())
+        print(f"driver + guardian kill -9: worst hover {worst_h:.2f} s, ground {worst_g:.2f} s")
+        assert len(times) == 4
+        assert worst_h <= RESTART_HOVER_S and worst_g <= RESTART_GROUND_S, times
+        seen = run.wait_for(lambda r: count(r, "driver restarted", "the driver") >= 4, 5.0)
+        assert seen is not None, run.state.warnings
+        report = run.finish()
+    assert report is not None
+    by_driver = {i["drone"]: i for i in report["incidents"] if i["by"] == "driver"}
+    assert sorted(by_driver) == ["tello1", "tello2", "tello3", "tello4"], report["incidents"]
+    for drone, (hover, _) in times.items():
+        inc = by_driver[drone]
+        assert inc["outcome"] == "hovered it, re-synced (encircle)", inc
+        # what the operator is told matches the truth: from the last rc to the hover
+        assert abs(inc["uncommanded_s"] - hover) <= 0.4, (inc, hover)
+        assert abs(inc["since_s"] - t) <= 0.5, inc
+    assert all(report["taken_out"][d] == "link lost" for d in by_driver), report["taken_out"]
