@@ -4,6 +4,7 @@ Operator commands and phase rules, the failsafe ladder, and a whole automatic mi
 synthetic inputs, which must give the same outputs when run twice (what a re-run relies on).
 """
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -71,6 +72,8 @@ class World:
         self.flying: dict[str, bool] = dict.fromkeys(self.pos, False)
         self.link: dict[str, str] = dict.fromkeys(self.pos, "ok")
         self.sensed: dict[str, bool] = dict.fromkeys(self.pos, True)  # in the mocap frames
+        self.incident: dict[str, m.Incident | None] = dict.fromkeys(self.pos)
+        self.guardian = "ok"
         self.seq = 0
         self.sent: dict[str, list] = {"frame": [], "telemetry": []}  # as a recorder keeps them
 
@@ -91,6 +94,8 @@ class World:
                     link_age_s=0.05,
                     rtt_ms=10.0,
                     flying=self.flying[d],
+                    incident=self.incident[d],
+                    guardian=self.guardian,
                 )
                 tm = m.stamped(tm, src="driver", seq=self.seq)
                 self.sent["telemetry"].append(tm)
@@ -123,7 +128,8 @@ class World:
             self.core.on_ack(c.drone, c.action, True, "", self.now)
 
 
-def fly(seconds: float, seed: int = 0, cut_link_at: float | None = None):
+def fly(seconds: float, seed: int = 0, cut_link_at: float | None = None, events=None):
+    """`events(world, now)`, if given, changes the world before each step."""
     core = ExecutiveCore(MISSION, auto=True, seed=seed, started_at=0.0)
     world = World(core)
     outputs = []
@@ -131,6 +137,8 @@ def fly(seconds: float, seed: int = 0, cut_link_at: float | None = None):
         now = k * 0.05
         if cut_link_at is not None and now >= cut_link_at:
             world.link["tello2"] = "lost"
+        if events is not None:
+            events(world, now)
         world.feed(now, 1000.0 + now)
         out = core.tick(now, 1000.0 + now)
         world.answer(out.commands)
@@ -169,6 +177,55 @@ def test_a_lost_link_takes_the_drone_out_and_lands_it():
     lands = [c for o in outputs for c in o.commands if c.drone == "tello2" and c.action == "land"]
     assert lands, "no land was sent to the lost drone"
     assert any("tello2: link lost: land" in w for w in outputs[-1].state.warnings)
+
+
+def test_an_incident_is_warned_once_and_reported_with_its_newest_outcome():
+    landing = m.Incident(
+        since_s=1003.0,
+        uncommanded_s=0.26,
+        by="guardian",
+        cause="driver restarted",
+        outcome="hovered and is landing it",
+    )
+
+    def events(world: World, now: float) -> None:
+        if now >= 3.0:
+            world.incident["tello1"] = landing
+        if now >= 4.0:  # the guardian's landing ended
+            world.incident["tello1"] = m.Incident(
+                **{**msgspec.structs.asdict(landing), "outcome": "hovered and landed it"}
+            )
+
+    core, outputs = fly(5.0, events=events)
+    warned = [w for w in outputs[-1].state.warnings if "uncommanded" in w]
+    assert warned == [
+        "tello1: uncommanded 0.26 s at 00:16:43 UTC (driver restarted); the guardian hovered and "
+        "is landing it"
+    ]
+    assert core.report()["incidents"] == [
+        {
+            "drone": "tello1",
+            "since_s": 1003.0,
+            "uncommanded_s": 0.26,
+            "by": "guardian",
+            "cause": "driver restarted",
+            "outcome": "hovered and landed it",
+        }
+    ]
+
+
+def test_a_missing_guardian_is_warned_refuses_takeoff_and_its_return_is_warned():
+    def events(world: World, now: float) -> None:
+        world.guardian = "gone" if now < 2.0 else "ok"
+
+    _, outputs = fly(4.0, events=events)
+    phases = [o.state.phase for o in outputs]
+    gone_steps = [p for o, p in zip(outputs, phases, strict=True) if o.now < 2.0]
+    assert "takeoff" not in gone_steps and phases[-1] == "encircle"  # took off once it was back
+    warnings = outputs[-1].state.warnings
+    assert sum("Tello guardian gone: the last resort is missing" in w for w in warnings) == 1
+    assert any("preflight no-go: Tello guardian gone" in w for w in warnings)
+    assert sum("Tello guardian back" in w for w in warnings) == 1
 
 
 def test_a_rerun_of_the_tick_records_repeats_the_setpoints_exactly():

@@ -30,6 +30,11 @@ RESTART_HOVER_S = 6.0
 RESTART_GROUND_S = 10.0
 
 
+def kill_seed(default: int) -> int:
+    """The seed of the kill moments (GS_KILL_SEED=N picks others, to measure several)."""
+    return int(os.environ.get("GS_KILL_SEED", default))
+
+
 def count(run: DemoRun, *words: str) -> int:
     return sum(all(w in text for w in words) for text in run.state.warnings)
 
@@ -37,7 +42,7 @@ def count(run: DemoRun, *words: str) -> int:
 def test_guardian_kill_9_flight_goes_on_warned_restarted_and_still_catches_a_driver_kill(tmp_path):
     with DemoRun(tmp_path, duration_s=25, base_octet=238) as run:
         encircling_for(run, 1.0)
-        rng = np.random.default_rng(13)
+        rng = np.random.default_rng(kill_seed(13))
         with run.lock:
             landings = {d.drone: d.landings for d in run.truth.drones}
             since = len(run.truth_log)
@@ -80,7 +85,7 @@ def test_guardian_kill_9_flight_goes_on_warned_restarted_and_still_catches_a_dri
 
 def test_driver_and_guardian_kill_9_the_restarted_driver_hovers_and_resyncs(tmp_path):
     with DemoRun(tmp_path, duration_s=25, base_octet=240) as run:
-        encircling_for(run, moment(int(os.environ.get("GS_KILL_SEED", "11"))))
+        encircling_for(run, moment(kill_seed(11)))
         t = time.time()
         os.kill(run.child_pid("drivers.tello.guardian"), signal.SIGKILL)
         os.kill(run.child_pid("drivers.tello"), signal.SIGKILL)

@@ -1,5 +1,6 @@
 """The Tello driver process logic on the bus, against fake Tellos over real UDP."""
 
+import socket
 import threading
 import time
 import uuid
@@ -292,3 +293,86 @@ def test_a_replayed_setpoint_is_dropped_and_moves_nothing(rig):
         time.sleep(0.01)
     assert peak < 0.05
     assert wait_until(lambda: newest_telemetry(session, d).setpoints.dropped_stale >= 1, 2.0)
+
+
+ADOPT_BASE = 242  # 127.0.0.242-243
+
+
+@pytest.mark.parametrize("phase", [None, "encircle"])
+def test_a_fresh_driver_hovers_a_drone_it_finds_flying_then_follows_the_executive(phase):
+    """A driver started while a drone flies at its last rc (its predecessor crashed, no guardian
+    left): rc 0 at once; with the executive encircling it takes setpoints again, with no word from
+    any executive it lands it. Either way the incident is in its telemetry."""
+    mission = load_scenario("paper-experiment")
+    state_port, hub = free_port(2), free_port()
+    addresses = {d.id: f"127.0.0.{ADOPT_BASE + i}" for i, d in enumerate(mission.drones[:2])}
+    d = next(iter(addresses))
+    stop = threading.Event()
+    with (
+        FakeTelloFleet(
+            2, base_ip_last_octet=ADOPT_BASE, state_target=("127.0.0.1", state_port)
+        ) as fleet,
+        bus.open_session(bus.BusConfig.hub(hub)) as session,
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as old_driver,
+    ):
+        threading.Thread(target=fleet.run, args=(stop,), daemon=True).start()
+        threading.Thread(
+            target=publish_poses, args=(session, fleet, list(addresses), stop), daemon=True
+        ).start()
+        for text in ("command", "takeoff"):  # the driver before this one, now dead
+            old_driver.sendto(text.encode(), (addresses[d], 8889))
+        assert wait_until(lambda: fleet[0].model.phase == Phase.FLYING, 10.0)
+        old_driver.sendto(b"rc 40 0 0 0", (addresses[d], 8889))
+        assert wait_until(lambda: fleet[0].model.rc_command == (40, 0, 0, 0), 1.0)
+        died = time.time()
+        exec_state = bus.Publisher(session, keys.exec_state(FLEET), m.ExecutiveState, src="ex")
+        telemetry = []
+        sub = bus.subscribe(session, keys.telemetry(FLEET, d), m.DroneTelemetry, telemetry.append)
+        node = TelloDriverNode(
+            mission,
+            addresses,
+            session,
+            fleet=FLEET,
+            link_kwargs={"state_port": state_port, "command_port": 0},
+            predecessor_exit_s=died,
+        )
+        node.start()
+        started = time.monotonic()
+        loop = threading.Thread(target=node.run, args=(stop,), daemon=True)
+        loop.start()
+        try:
+            assert wait_until(lambda: fleet[0].model.rc_command == (0, 0, 0, 0), 2.0)
+            hovered = time.monotonic() - started
+            assert hovered < 1.0  # its start waits at most ADOPT_WAIT_S for the state
+            assert fleet[1].model.phase == Phase.GROUNDED and not node.link.is_flying("tello2")
+            sp = bus.Publisher(session, keys.setpoint(FLEET, d), m.VelocitySetpoint, src="ex")
+            x0 = float(fleet[0].model.position[0])
+            t_end = time.monotonic() + 2.5
+            while time.monotonic() < t_end:  # an executive (or none) at 20 Hz
+                if phase is not None:
+                    exec_state.put(m.ExecutiveState(phase=phase))
+                    sp.put(
+                        m.VelocitySetpoint(drone=d, vx=0.5, vy=0, vz=0, source_stamp=time.time())
+                    )
+                time.sleep(0.05)
+            if phase is None:  # held in a hover, then landed: nobody to re-sync with
+                assert fleet[0].model.phase in (Phase.LANDING, Phase.GROUNDED)
+                outcome = "hovered it, then landed it (mission silent)"
+            else:
+                assert fleet[0].model.phase == Phase.FLYING
+                assert float(fleet[0].model.position[0]) - x0 > 0.3  # following setpoints
+                outcome = "hovered it, re-synced (encircle)"
+            assert wait_until(lambda: telemetry and telemetry[-1].incident is not None, 1.0)
+            inc = telemetry[-1].incident
+            assert (inc.by, inc.cause, inc.outcome, inc.since_s) == (
+                "driver",
+                "driver restarted",
+                outcome,
+                died,
+            )
+            assert 0.0 < inc.uncommanded_s < 2.0
+        finally:
+            stop.set()
+            loop.join(10)
+            sub.close()
+            node.close()

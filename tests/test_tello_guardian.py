@@ -1,6 +1,8 @@
 """The guardian's decision (pure, virtual clock) and its wire format."""
 
+import errno
 import itertools
+import socket
 
 from hypothesis import given
 from hypothesis import strategies as st
@@ -8,14 +10,20 @@ from hypothesis import strategies as st
 from drivers.tello.guardian import (
     HOVER,
     LAND,
+    STUCK_AFTER_S,
     Bye,
     Guardian,
+    GuardianReport,
     GuardianTimes,
     Heartbeat,
+    HeartbeatSender,
     Mode,
     encode_bye,
     encode_heartbeat,
+    fold_report,
+    guardian_status,
     parse_message,
+    parse_report_line,
 )
 
 DRONES = ["tello1", "tello2"]
@@ -146,3 +154,68 @@ def test_wire_format_round_trip_and_bad_input():
 @given(st.binary(max_size=200))
 def test_parse_never_raises(data):
     parse_message(data, DRONES)
+
+
+def test_guardian_status_from_the_heartbeat_sends():
+    assert guardian_status(None, None, 5.0) == "ok"
+    assert guardian_status(errno.ECONNREFUSED, 5.0, 5.0) == "gone"  # nothing bound: dead
+    assert guardian_status(errno.ENOENT, 5.0, 5.0) == "gone"
+    assert guardian_status(errno.EAGAIN, 5.0, 5.0 + STUCK_AFTER_S - 0.01) == "ok"  # busy
+    assert guardian_status(errno.EAGAIN, 5.0, 5.0 + STUCK_AFTER_S) == "stuck"  # hung
+
+
+def test_heartbeat_sender_sees_the_guardian_go_and_come_back(tmp_path):
+    path = str(tmp_path / "hb.sock")
+    sender = HeartbeatSender(path)
+    sender.beat({})
+    assert sender.status == "gone"  # not started yet
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as guardian:
+        guardian.bind(path)
+        sender.beat({"tello1": True})
+        assert sender.status == "ok" and guardian.recv(100) == b"hb 2 tello1:1"
+    sender.beat({})  # closed, its socket file left behind (as after kill -9)
+    assert sender.status == "gone"
+    sender.close()
+
+
+def test_report_lines_fold_into_one_record_per_takeover():
+    lines = [
+        '{"drone": "tello1", "event": "hover", "at": 10.3, "since": 10.0, "uncommanded_s": 0.3}',
+        '{"drone": "tello1", "event": "land", "at": 10.8, "since": 10.0, "uncommanded_s": 0.3}',
+        '{"drone": "tello2", "event": "land", "at": 11.0, "since": 10.2, "uncommanded_s": 0.8}',
+        '{"drone": "tello1", "event": "down", "at": 13.0, "since": 10.0, "uncommanded_s": 0.3,'
+        ' "how": "ok"}',
+        '{"drone": "tello1", "event": "hover", "at": 20.3, "since": 20.0, "uncommanded_s": 0.3}',
+        '{"drone": "tello1", "event": "released", "at": 20.5, "since": 20.0, "uncommanded_s": 0.3}',
+    ]
+    records: dict = {}
+    for line in lines:
+        rec = parse_report_line(line, DRONES)
+        assert rec is not None, line
+        fold_report(records, rec)
+    assert [(t.drone, t.since_s, t.outcome) for t in records.values()] == [
+        ("tello1", 10.0, "landed"),
+        ("tello2", 10.2, "landing"),
+        ("tello1", 20.0, "released"),
+    ]
+    assert records[("tello2", 10.2)].landing and records[("tello1", 10.0)].uncommanded_s == 0.3
+
+
+def test_report_reader_takes_only_whole_new_lines_and_skips_bad_ones(tmp_path):
+    path = tmp_path / "report.jsonl"
+    report = GuardianReport(str(path), DRONES)
+    assert report.poll() == [] and report.latest("tello1", 0.0) is None  # no file yet
+    hover = '{"drone": "tello1", "event": "hover", "at": 1.3, "since": 1.0, "uncommanded_s": 0.3}'
+    land = hover.replace('"hover"', '"land"')
+    path.write_text(hover + "\n" + land[:20])  # the guardian is half way through a line
+    assert [t.outcome for t in report.poll()] == ["hovering"]
+    with path.open("a") as f:
+        f.write(land[20:] + "\nnot json\n" + hover.replace("tello1", "ghost") + "\n")
+    assert [t.outcome for t in report.poll()] == ["landing"] and report.bad_lines == 2
+    assert report.latest("tello1", 0.5).landing and report.latest("tello1", 1.5) is None
+    assert report.poll() == []
+
+
+@given(st.text(max_size=200))
+def test_report_line_parse_never_raises(text):
+    parse_report_line(text, DRONES)

@@ -592,11 +592,10 @@ class TelloDriverNode:
             if action == "resume":  # the executive's setpoints (or land) from here on; the
                 rt.setpoint, rt.setpoint_at = None, now  # watchdog lands it without any
             inc = rt.incident
-            outcome = (
-                f"hovered it, re-synced ({phase})"
-                if action == "resume"
-                else (f"hovered it, then landed it (mission {phase or 'silent'})")
-            )
+            if action == "resume":
+                outcome = f"hovered it, re-synced ({phase})"
+            else:
+                outcome = f"hovered it, then landed it (mission {phase or 'silent'})"
             if inc is not None and inc.by == "driver":
                 rt.incident = msgspec.structs.replace(inc, outcome=outcome)
         log.warning("%s: re-sync: %s", drone, outcome)
