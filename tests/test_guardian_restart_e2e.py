@@ -24,10 +24,13 @@ from test_failsafes_e2e import encircling_for
 from test_guardian_e2e import check, moment, running, stop_times
 
 # The guardian and driver both gone: nothing commands the drones until the launcher's restarted
-# driver is up (its Python start, the bus, the one-driver check) and hovers them. Measured worst
-# over 5 kill moments on the shared 2-core machine: see README (Driver or launcher gone).
-RESTART_HOVER_S = 6.0
-RESTART_GROUND_S = 10.0
+# driver is up (its Python start, the bus, the one-driver check) and hovers them. The issue sets
+# no bound for this double fault; worst measured over 6 kill moments on the shared 2-core machine
+# (load ~9): 5.8 s to hover, 8.5 s to the ground. Asserted: well before the Tello's own 15 s.
+RESTART_HOVER_S = 10.0
+RESTART_GROUND_S = 14.0
+WARNED_S = 1.0  # guardian gone -> the executive's warning (measured worst 0.18 s, 9 kills)
+BACK_S = 15.0  # -> restarted and heard from again (measured worst 4.5 s under load)
 
 
 def kill_seed(default: int) -> int:
@@ -52,10 +55,10 @@ def test_guardian_kill_9_flight_goes_on_warned_restarted_and_still_catches_a_dri
             old = run.child_pid("drivers.tello.guardian")
             t0 = time.monotonic()
             os.kill(old, signal.SIGKILL)
-            got = run.wait_for(lambda r, k=k: count(r, "Tello guardian gone") > k, 3.0)
+            got = run.wait_for(lambda r, k=k: count(r, "Tello guardian gone") > k, WARNED_S)
             assert got is not None, run.state.warnings
             warned.append(time.monotonic() - t0)
-            got = run.wait_for(lambda r, k=k: count(r, "Tello guardian back") > k, 5.0)
+            got = run.wait_for(lambda r, k=k: count(r, "Tello guardian back") > k, BACK_S)
             assert got is not None, run.state.warnings
             back.append(time.monotonic() - t0)
             assert not running(old) and run.child_pid("drivers.tello.guardian") != old

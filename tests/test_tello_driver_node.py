@@ -342,7 +342,7 @@ def test_a_fresh_driver_hovers_a_drone_it_finds_flying_then_follows_the_executiv
         loop.start()
         try:
             assert wait_until(lambda: fleet[0].model.rc_command == (0, 0, 0, 0), 2.0)
-            hovered = time.monotonic() - started
+            hovered, hovered_wall = time.monotonic() - started, time.time()
             assert hovered < 1.0  # its start waits at most ADOPT_WAIT_S for the state
             assert fleet[1].model.phase == Phase.GROUNDED and not node.link.is_flying("tello2")
             sp = bus.Publisher(session, keys.setpoint(FLEET, d), m.VelocitySetpoint, src="ex")
@@ -370,7 +370,9 @@ def test_a_fresh_driver_hovers_a_drone_it_finds_flying_then_follows_the_executiv
                 outcome,
                 died,
             )
-            assert 0.0 < inc.uncommanded_s < 2.0
+            assert abs(inc.uncommanded_s - (hovered_wall - died)) < 0.3  # what it was, told
+            if phase is None:
+                assert wait_until(lambda: not node.link.is_flying(d), 10.0)
         finally:
             stop.set()
             loop.join(10)
