@@ -4,7 +4,8 @@ On the real dry run (`groundstation demo --headless`), judged on the sim backend
 as in tests/test_guardian_e2e.py:
 
 - the guardian killed mid-flight (several times): the flight goes on untouched, the operator is
-  told at once (executive warning, launcher line) and the guardian is back; then a driver kill is
+  told at once (executive warning, launcher line) and the guardian is back; a hung (SIGSTOP)
+  guardian is told as well, as is its return; then a driver kill is
   still caught by the restarted guardian, the restarted driver reports the takeover (UI warnings
   and the run report);
 - the guardian and the driver killed together (no last resort left): the restarted driver finds
@@ -30,6 +31,7 @@ from test_guardian_e2e import check, moment, running, stop_times
 RESTART_HOVER_S = 10.0
 RESTART_GROUND_S = 14.0
 WARNED_S = 1.0  # guardian gone -> the executive's warning (measured worst 0.18 s, 9 kills)
+STUCK_WARNED_S = 3.0  # SIGSTOP'd: its queue (10 datagrams) full, then 1 s of full queue
 BACK_S = 15.0  # -> restarted and heard from again (measured worst 4.5 s under load)
 
 
@@ -69,6 +71,17 @@ def test_guardian_kill_9_flight_goes_on_warned_restarted_and_still_catches_a_dri
             assert all(d.phase == "flying" and d.since_command_s < 0.3 for d in t.drones), t
         assert {d.drone: d.landings for d in window[-1].drones} == landings
         assert not (run.log_dir / "guardian-report.jsonl").exists()  # it never stepped in
+
+        hung = run.child_pid("drivers.tello.guardian")  # a hung guardian: its queue fills
+        t0 = time.monotonic()
+        os.kill(hung, signal.SIGSTOP)
+        try:
+            got = run.wait_for(lambda r: count(r, "Tello guardian stuck") == 1, STUCK_WARNED_S)
+            assert got is not None, run.state.warnings
+            print(f"guardian SIGSTOP: warned after {time.monotonic() - t0:.2f} s")
+        finally:
+            os.kill(hung, signal.SIGCONT)
+        assert run.wait_for(lambda r: count(r, "Tello guardian back") == 4, 3.0) is not None
 
         t = time.time()  # the restarted guardian does its job
         os.kill(run.child_pid("drivers.tello"), signal.SIGKILL)

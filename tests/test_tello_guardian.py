@@ -88,6 +88,23 @@ def test_once_landing_a_returning_driver_does_not_stop_it():
     assert (LAND in {c for _, _, c in sent}) and g.drones["tello1"].mode is Mode.LANDING
 
 
+def test_its_own_stall_is_not_taken_for_the_drivers_silence():
+    g = Guardian(DRONES, 0.0)
+    run(g, 0.0, 1.0, tello1=True)
+    assert g.step(2.7) == [] and g.stalls == 1  # stopped 1.7 s: first read what came meanwhile
+    assert run(g, 2.72, 4.0, tello1=True) == []  # the driver was fine all along
+    sent = run(g, 4.0, 5.0)  # now the driver is silent: the usual thresholds from its last beat
+    assert min(t for t, _, c in sent if c == HOVER) <= 3.98 + T.hover_after_s + 0.021
+    g = Guardian(DRONES, 0.0)
+    run(g, 0.0, 1.0, tello1=True)
+    assert g.step(2.7) == []
+    assert ("tello1", LAND) in g.step(2.72)  # nothing came: the driver is silent, 1.7 s now
+    starved = Guardian(DRONES, 0.0)  # steps always 0.3 s apart: it still acts
+    run(starved, 0.0, 1.0, tello1=True)
+    sent = [c for t in (1.3, 1.6, 1.9, 2.2) for _, c in starved.step(t)]
+    assert LAND in sent
+
+
 def test_a_drone_whose_rc_fails_is_taken_over_alone():
     g = Guardian(DRONES, 0.0)
     run(g, 0.0, 1.0, tello1=True, tello2=True)

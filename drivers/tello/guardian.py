@@ -120,6 +120,7 @@ class GuardianTimes:
     land_resend_s: float = 0.5  # land re-sent this often until ok
     give_up_s: float = 10.0  # stop re-sending land this long after the takeover
     orphan_exit_s: float = 30.0  # no heartbeat this long, nothing flying: exit
+    self_stall_s: float = 0.2  # its own steps this far apart: it did not run (stopped, starved)
 
 
 @dataclass
@@ -152,6 +153,9 @@ class Guardian:
         self.bye = False
         self.stop_requested = False
         self.takeovers: dict[str, Takeover] = {}
+        self.last_step_at: float | None = None
+        self.stalls = 0  # times it found it had not run for self_stall_s
+        self._skipped = False
 
     # inputs
     def heartbeat(self, now: float, hb: Heartbeat) -> None:
@@ -195,6 +199,16 @@ class Guardian:
         """The (drone, command) datagrams to send now."""
         out: list[tuple[str, str]] = []
         tm = self.times
+        stalled = self.last_step_at is not None and now - self.last_step_at >= tm.self_stall_s
+        self.last_step_at = now
+        if stalled and not self._skipped:
+            # The guardian itself did not run (SIGSTOP, starved): heartbeats may wait unread in
+            # its socket. Decide at the next step, after reading them (one skip in a row at most:
+            # a guardian starved for good still acts, every other step).
+            self.stalls += 1
+            self._skipped = True
+            return out
+        self._skipped = False
         for drone, w in self.drones.items():
             if w.mode in (Mode.DRIVEN, Mode.HELD):
                 age = now - w.last_ok_at
