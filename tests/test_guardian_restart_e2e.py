@@ -26,11 +26,11 @@ from test_guardian_e2e import check, moment, running, stop_times
 
 # The guardian and driver both gone: nothing commands the drones until the launcher's restarted
 # driver is up (its Python start, the bus, the one-driver check) and hovers them. The issue sets
-# no bound for this double fault; worst measured over 6 kill moments on the shared 2-core machine
+# no bound for this double fault; worst measured over 8 kill moments on the shared 2-core machine
 # (load ~9): 5.8 s to hover, 8.5 s to the ground. Asserted: well before the Tello's own 15 s.
 RESTART_HOVER_S = 10.0
 RESTART_GROUND_S = 14.0
-WARNED_S = 1.0  # guardian gone -> the executive's warning (measured worst 0.18 s, 9 kills)
+WARNED_S = 1.0  # guardian gone -> the executive's warning (measured worst 0.22 s, 27 kills)
 STUCK_WARNED_S = 3.0  # SIGSTOP'd: its queue (10 datagrams) full, then 1 s of full queue
 BACK_S = 15.0  # -> restarted and heard from again (measured worst 4.5 s under load)
 
