@@ -78,7 +78,8 @@ __all__ = [
     "OperatorCommand",
     "Pose",
     "Quaternion",
-    "RangeScan",
+    "ReplayControl",
+    "ReplayStatus",
     "SensedDrone",
     "SensedPose",
     "SensingFrame",
@@ -521,21 +522,6 @@ class Pose(Message, frozen=True, kw_only=True, tag="pose"):
     """Mocap frame time, s since the Unix epoch (0 if unknown)."""
 
 
-class RangeScan(Message, frozen=True, kw_only=True, tag="range_scan"):
-    """What one drone senses in one sample period (paper Sec. II-B), alone. The range adapter
-    publishes the whole frame instead (:class:`SensingFrame`); nothing publishes this now."""
-
-    drone: Id
-    position: Vec3
-    """The drone's own position, world ENU m."""
-    ranges: Annotated[list[TargetRange], msgspec.Meta(max_length=MAX_LIST)] = []
-    """One entry per target within the sensing radius r2."""
-    obstacles: Annotated[list[Obstacle], msgspec.Meta(max_length=MAX_LIST)] = []
-    """Obstacles within the sensing radius."""
-    source_stamp: NonNeg
-    """Mocap frame time the scan was computed from, s since the Unix epoch."""
-
-
 class SensedPose(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
     """A rigid body's pose in a SensingFrame (the body fields of :class:`Pose`), world ENU.
     Fields at their default are left out on the wire (a frame is sent at the mocap rate)."""
@@ -753,6 +739,42 @@ class CommandAudit(Message, frozen=True, kw_only=True, tag="command_audit"):
     """Request sent → outcome, ms (``reply`` and ``failed``)."""
 
 
+REPLAY_ACTIONS: Final = ("play", "pause", "seek", "speed")
+ReplayAction = Literal["play", "pause", "seek", "speed"]
+MAX_REPLAY_SPEED: Final = 64.0
+"""Fastest replay, x real time."""
+
+
+class ReplayControl(Message, frozen=True, kw_only=True, tag="replay_control"):
+    """The UI's timeline to a replay (``groundstation replay``): play, pause, seek to
+    ``position_s`` or set ``speed``. Never reaches anything that flies."""
+
+    action: ReplayAction
+    position_s: Annotated[float, msgspec.Meta(ge=0.0, le=1e7)] | None = None
+    """seek: the recording time to go to, s from the recording's first message."""
+    speed: Annotated[float, msgspec.Meta(gt=0.0, le=MAX_REPLAY_SPEED)] | None = None
+    """speed: the new playback speed, x real time."""
+
+
+class ReplayStatus(Message, frozen=True, kw_only=True, tag="replay_status"):
+    """Where a replay is (several times a second, and after every ReplayControl)."""
+
+    file: Text
+    """The recording's file name."""
+    position_s: NonNeg
+    """Recording time now shown, s from the recording's first message."""
+    duration_s: NonNeg
+    """The recording's length, s."""
+    speed: Annotated[float, msgspec.Meta(gt=0.0, le=MAX_REPLAY_SPEED)]
+    playing: bool
+    ended: bool = False
+    """The recording's end was reached (playback paused there)."""
+    start_wall_s: NonNeg = 0.0
+    """Wall time of the recording's first message, s since the Unix epoch."""
+    late_ms: NonNeg = 0.0
+    """Latest a message went out after its due time since the previous status, ms."""
+
+
 INPUT_KINDS: Final = ("frame", "scan", "telemetry", "pose", "ack", "operator")
 InputKind = Literal["frame", "scan", "telemetry", "pose", "ack", "operator"]
 MAX_TICK_INPUTS: Final = 4096
@@ -811,11 +833,12 @@ ANY_MESSAGE_TYPES: Final = (
     DroneCommand,
     CommandAck,
     Pose,
-    RangeScan,
     ExecutiveState,
     OperatorCommand,
     OperatorAck,
     VideoFrame,
+    ReplayControl,
+    ReplayStatus,
 )
 """Every concrete message type."""
 
@@ -830,11 +853,12 @@ AnyMessage = (
     | DroneCommand
     | CommandAck
     | Pose
-    | RangeScan
     | ExecutiveState
     | OperatorCommand
     | OperatorAck
     | VideoFrame
+    | ReplayControl
+    | ReplayStatus
 )
 
 M = TypeVar("M", bound=Message)
@@ -1179,3 +1203,50 @@ def decode_any(data: object, stats: DecodeStats | None = None) -> Message | None
     Rejections are counted under the type name ``"any"``.
     """
     return _decode_as(data, AnyMessage, "any", stats)
+
+
+# ---------------------------------------------------------------------------------------------
+# Fault injection (the sim backend's ``sim/fault`` queryable; dry runs and tests only)
+# ---------------------------------------------------------------------------------------------
+
+FaultAction = Literal[
+    "mute",
+    "unmute",
+    "reply_delay",
+    "reply_error",
+    "loss",
+    "jitter",
+    "battery",
+    "garbage_state",
+    "mocap_dropout",
+    "clear",
+]
+"""What a fault does; ``sim_backend/backend.py`` documents each action and its ``value``."""
+
+FAULT_ACTIONS: Final = FaultAction.__args__
+
+
+class FaultRequest(Message, frozen=True, kw_only=True, tag="fault_request"):
+    """One fault to inject into the sim backend's world."""
+
+    action: FaultAction
+    drone: Id | None = None
+    """Drone id (for mocap_dropout also a target id); None: every drone."""
+    value: float | None = None
+    """The action's parameter: s, %, probability or count, by action."""
+
+
+class FaultReply(Message, frozen=True, kw_only=True, tag="fault_reply"):
+    """The sim backend's answer to a FaultRequest."""
+
+    ok: bool
+    action: Annotated[str, msgspec.Meta(max_length=MAX_TEXT)] = ""
+    drones: Annotated[list[Id], msgspec.Meta(max_length=MAX_LIST)] = []
+    """Ids the fault was applied to (drones, or bodies' owners for mocap_dropout)."""
+    error: Annotated[str, msgspec.Meta(max_length=MAX_TEXT)] = ""
+    """Empty when ok; else why nothing was changed."""
+
+
+ANY_MESSAGE_TYPES = (*ANY_MESSAGE_TYPES, FaultRequest, FaultReply)  # type: ignore[misc]
+AnyMessage = AnyMessage | FaultRequest | FaultReply  # type: ignore[misc]
+__all__ += ["FAULT_ACTIONS", "FaultAction", "FaultReply", "FaultRequest"]

@@ -7,6 +7,7 @@ hardware-in-the-loop dry run and real flights all drive this same class.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,9 +25,13 @@ from groundstation.algorithms.encirclement import (
 from groundstation.algorithms.safety import (
     PathModel,
     SafetyReport,
+    braking_filter,
     geofence_filter,
     separation_filter,
 )
+
+if TYPE_CHECKING:
+    from groundstation.scenario import Scenario
 
 # How fast a pair's circle widens to search for a lost target, or narrows once found (m/s).
 SEARCH_WIDEN_MPS = 0.25
@@ -60,6 +65,7 @@ class EncirclementPipeline:
         geofence: tuple[float, float, float, float, float, float] | None = None,
         fence_margin_m: float = 0.3,
         vehicle_response: tuple[float, float, float] | None = None,
+        vehicle_lag_s: float = 0.0,
     ) -> None:
         self.n_drones = n_drones
         self.n_targets = n_targets
@@ -86,6 +92,9 @@ class EncirclementPipeline:
         # the orbit forward. None: the setpoint is sent as the law gives it.
         self.vehicle_response = vehicle_response
         self._last_desired = np.zeros((n_drones, 3))  # before the lead, for its rate limit
+        # Velocity vehicles: the lag the separation filter predicts their paths with (the
+        # [vehicle] lag_s, compensated or not): a lagging drone keeps its velocity a while.
+        self.vehicle_lag_s = vehicle_lag_s
 
     # --- assignment -------------------------------------------------------------------------
     def assign(
@@ -257,11 +266,9 @@ class EncirclementPipeline:
         d_drone = 2 * self.control.r_safe_m + self.margin_m
         d_obstacle = self.control.r_safe_m + self.margin_m
         if self.path_model == "double_integrator":
-            # Filter the mean velocity over the period, then back to u: displacement dt * v-bar.
-            # Only the next sample x^(k+1) is constrained: eq. 17 leaves an undamped velocity
-            # mode (v+ = 2 v-bar - v), and constraining mid-period points feeds it.
+            # Filter the mean velocity over the period (safe along the path), then back to u.
             v_bar = drone_vel + 0.5 * dt_s * forces.u
-            v_bar, safety = separation_filter(
+            v_bar, safety = braking_filter(
                 drone_pos,
                 drone_vel,
                 v_bar,
@@ -270,8 +277,6 @@ class EncirclementPipeline:
                 obstacle_xy,
                 obstacle_radius,
                 d_obstacle,
-                model="double_integrator",
-                substeps=1,
                 active=self.available,
             )
             u = forces.u.copy()
@@ -295,6 +300,7 @@ class EncirclementPipeline:
                 model="velocity",
                 substeps=1,
                 active=self.available,
+                lag_s=self.vehicle_lag_s,
             )
             v_sp = limit_horizontal(v_sp, self.limits.max_speed_mps)
             u = forces.u
@@ -306,3 +312,26 @@ class EncirclementPipeline:
         v_sp[~self.available | ~sane] = 0.0
         self._last_setpoint = v_sp
         return StepOutput(u, v_sp, forces, safety, breach)
+
+
+def build_pipeline(sc: Scenario, path_model: PathModel | None = None) -> EncirclementPipeline:
+    """The pipeline a scenario (mission) asks for, geofence included: the batch sim, the executive
+    and the fuzzers build it here. `path_model` None: the scenario's vehicle model; the
+    executive passes "velocity" (it sends velocity setpoints to the drivers, whatever the model).
+    """
+    if path_model is None:
+        path_model = "double_integrator" if sc.vehicle.model == "double_integrator" else "velocity"
+    return EncirclementPipeline(
+        len(sc.drones),
+        len(sc.targets),
+        sc.cbaa_params(),
+        sc.dtse_params(),
+        sc.encirclement_params(),
+        sc.vehicle_limits(),
+        sensing_radius_m=sc.sensing.r2_m,
+        path_model=path_model,
+        geofence=sc.geofence(),
+        fence_margin_m=sc.safety.fence_margin_m,
+        vehicle_response=sc.vehicle_response(),
+        vehicle_lag_s=sc.vehicle.lag_s if sc.vehicle.model == "tello" else 0.0,
+    )

@@ -43,11 +43,13 @@ from dataclasses import dataclass, field
 import msgspec
 import numpy as np
 
+from drivers.tello.addresses import drone_addresses
 from drivers.tello.envelope import DroneEnvelope, EnvelopeLimits
 from drivers.tello.guardian import GuardianReport, GuardianTimes, HeartbeatSender, TakeoverRecord
 from drivers.tello.intake import SetpointGate
-from drivers.tello.link import TelloFleetLink, drone_addresses, on_the_ground
+from drivers.tello.link import TelloFleetLink
 from drivers.tello.resync import PHASE_FRESH_S, guardian_incident, resync_action
+from drivers.tello.sdk import on_the_ground
 from drivers.tello.video_ports import video_streams
 from drivers.tello.watchdog import SetpointWatchdog
 from groundstation import bus, keys
