@@ -10,7 +10,8 @@ heartbeat stops or marks the drone, and the guardian speaks the Tello SDK from i
 `rc 0 0 0 0` at once, then `land`, re-sent until the drone answers `ok` (touchdown) or says it is
 not flying, bounded. While the heartbeat is healthy it sends nothing: it never fights a live
 driver. Its decision (`Guardian`) is pure and clock-injected; the process around it is a select
-loop. No bus: nothing here depends on Zenoh.
+loop. Its own stall (SIGSTOP, starved of CPU) is not the driver's silence: after one it reads the
+heartbeats waiting in its socket before it judges their age. No bus: nothing here depends on Zenoh.
 
 It is started by the launcher without the parent-death signal and in its own session, so it
 outlives the launcher; it exits by itself when the driver said goodbye with nothing flying, when
