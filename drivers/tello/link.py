@@ -52,6 +52,7 @@ from drivers.tello.sdk import (
     format_port,
     format_rc,
     is_failure,
+    on_the_ground,
     parse_state_fields,
     reply_fits,
 )
@@ -323,6 +324,12 @@ class TelloFleetLink:
         with d.cond:
             return d.flying
 
+    def adopt(self, drone_id: str) -> None:
+        """Take a drone found airborne (a restarted driver) as flying: kept alive, rc accepted."""
+        d = self._drone(drone_id)
+        with d.cond:
+            d.flying = True
+
     # ---- requests ----------------------------------------------------------------------------
     def connect(self, drone_id: str) -> None:
         """Enter SDK mode (`command`); returns on `ok`."""
@@ -361,12 +368,7 @@ class TelloFleetLink:
     def _wait_grounded(self, d: _Drone, timeout_s: float) -> bool:
         def grounded() -> bool:
             st = d.state
-            return (
-                st is not None
-                and self._clock() - st.received_at < 0.5
-                and st.height_m <= 0.1
-                and (st.tof_m is None or st.tof_m <= 0.3)
-            )
+            return st is not None and self._clock() - st.received_at < 0.5 and on_the_ground(st)
 
         with d.cond:
             return d.cond.wait_for(grounded, timeout_s)

@@ -208,6 +208,11 @@ class TelloState:
         return 0.5 * (self.temp_low_c + self.temp_high_c)
 
 
+def on_the_ground(st: TelloState) -> bool:
+    """The drone's own state shows it on the ground: height <= 0.1 m and ToF <= 0.3 m."""
+    return st.height_m <= 0.1 and (st.tof_m is None or st.tof_m <= 0.3)
+
+
 def parse_state_packet(data: bytes, received_at: float) -> TelloState | None:
     """Validate and convert one state datagram; None if malformed."""
     fields = parse_state_fields(data)
