@@ -70,6 +70,7 @@ __all__ = [
     "InvalidMessage",
     "LatencyHops",
     "LinkCounters",
+    "MarkerDetection",
     "Message",
     "Obstacle",
     "OperatorAck",
@@ -113,6 +114,9 @@ MAX_ASSIGNED_DRONES: Final = 256
 
 MAX_JPEG_BYTES: Final = 150_000
 """Largest JPEG in a VideoFrame (base64 on the wire: 4/3 of it, under MAX_PAYLOAD_BYTES)."""
+
+MAX_MARKERS: Final = 32
+"""Most marker detections carried by one :class:`VideoFrame`."""
 
 MAX_TEXT: Final = 128
 """Longest free-text string (characters)."""
@@ -603,6 +607,22 @@ class ExecutiveState(Message, frozen=True, kw_only=True, tag="exec_state"):
     """Same, worst drone's 99th percentile, ms."""
 
 
+class MarkerDetection(msgspec.Struct, frozen=True, kw_only=True):
+    """A fiducial marker (AprilTag 36h11) the driver's video process found in a frame."""
+
+    id: Annotated[int, msgspec.Meta(ge=0, le=586)]
+    """Tag id."""
+    corners: Annotated[
+        list[Annotated[list[float], msgspec.Meta(min_length=2, max_length=2)]],
+        msgspec.Meta(min_length=4, max_length=4),
+    ]
+    """The tag's corners TL, TR, BR, BL as [u, v] px in the frame's JPEG (u right, v down)."""
+    range_m: NonNeg | None = None
+    """Camera -> tag centre (solvePnP, IPPE square), m; None when the tag's size is unknown."""
+    bearing_deg: Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)] | None = None
+    """Horizontal angle of the tag centre from the optical axis, + to the right, deg."""
+
+
 class VideoFrame(Message, frozen=True, kw_only=True, tag="video_frame"):
     """The newest decoded camera frame of one drone, JPEG-compressed (the driver's video
     process, at the mission's video.bus_rate_hz). Bytes travel as base64 in the JSON."""
@@ -627,6 +647,8 @@ class VideoFrame(Message, frozen=True, kw_only=True, tag="video_frame"):
     """Frames dropped while waiting for a key frame after a loss or an error."""
     datagrams: Count = 0
     """Video datagrams received from the drone so far."""
+    markers: Annotated[list[MarkerDetection], msgspec.Meta(max_length=MAX_MARKERS)] = []
+    """Markers found in this frame (mission tag sizes give their range)."""
 
 
 class BodyState(msgspec.Struct, frozen=True, kw_only=True):

@@ -1,4 +1,4 @@
-"""The Tello's forward camera in the sim world: a pinhole model and a simple renderer.
+"""The Tello's forward camera in the sim world: a simple renderer through its pinhole model.
 
 Pure numpy + OpenCV drawing: no sockets, threads or clocks. World frame x east, y north, z up
 (m); Tello yaw in degrees, clockwise seen from above, 0 = world +y. The camera looks along the
@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-TELLO_CALIBRATION_960X720: tuple[float, float, float, float] = (921.2, 919.0, 459.9, 351.2)
-"""Published Tello intrinsics at 960x720: fx, fy, cx, cy (px)."""
+from drivers.tello.camera import PinholeCamera
+
 NEAR_M = 0.05
 PILLAR_HEIGHT_M = 2.5
 TARGET_BOX_M = (0.4, 0.3, 0.25)  # x, y, z extent of a UGV body
@@ -36,38 +36,6 @@ PILLAR = (150, 150, 155)
 DRONE = (40, 40, 45)
 MAST = (70, 70, 70)
 PALETTE = ((220, 60, 50), (50, 110, 220), (240, 180, 30), (150, 60, 200), (40, 170, 120))
-
-
-@dataclass(frozen=True)
-class PinholeCamera:
-    """Intrinsics (px) of an undistorted pinhole camera."""
-
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-    @classmethod
-    def tello(cls, width: int = 960, height: int = 720) -> PinholeCamera:
-        """The Tello calibration scaled from 960x720 to width x height."""
-        fx, fy, cx, cy = TELLO_CALIBRATION_960X720
-        sx, sy = width / 960.0, height / 720.0
-        return cls(width, height, fx * sx, fy * sy, cx * sx, cy * sy)
-
-    @property
-    def matrix(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
-    @property
-    def fov_deg(self) -> tuple[float, float]:
-        """Horizontal and vertical field of view (deg)."""
-        h = math.degrees(math.atan(self.cx / self.fx) + math.atan((self.width - self.cx) / self.fx))
-        v = math.degrees(
-            math.atan(self.cy / self.fy) + math.atan((self.height - self.cy) / self.fy)
-        )
-        return h, v
 
 
 def camera_rotation(yaw_deg: float) -> np.ndarray:

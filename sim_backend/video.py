@@ -21,7 +21,8 @@ from collections.abc import Callable, Sequence
 import av
 import numpy as np
 
-from sim_backend.camera import PinholeCamera, Renderer, Scene
+from drivers.tello.camera import PinholeCamera
+from sim_backend.camera import Renderer, Scene
 from sim_backend.fake_tello import FakeTello
 
 log = logging.getLogger(__name__)

@@ -11,9 +11,28 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.tello.video import DATAGRAM_BYTES, StreamDecoder, VideoReceiver, jpeg_of
+from drivers.tello.camera import MarkerRanger, PinholeCamera
+from drivers.tello.video import (
+    DATAGRAM_BYTES,
+    StreamDecoder,
+    VideoReceiver,
+    jpeg_of,
+    marker_detections,
+)
+from groundstation import messages as m
 from groundstation.launcher import free_port
-from sim_backend.camera import PinholeCamera, Renderer, Scene, SceneMarker, SceneTarget
+from groundstation.ui.video import draw_markers
+from sim_backend.camera import (
+    QUIET_CELLS,
+    TAG_CELLS,
+    Renderer,
+    Scene,
+    SceneMarker,
+    SceneTarget,
+    marker_faces,
+    project,
+    to_camera,
+)
 from sim_backend.fake_tello import FakeTelloFleet
 from sim_backend.video import H264Encoder, VideoStreamer, packetize
 
@@ -173,19 +192,39 @@ def test_stream_arrives_on_the_port_given_and_survives_a_lossy_relay(
 
 
 # ---- camera model and camera ranging ---------------------------------------------------------
-def _detect_range(img: np.ndarray, cam: PinholeCamera, size_m: float) -> dict[int, float]:
-    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11))
-    corners, ids, _ = det.detectMarkers(img)
-    s = size_m / 2.0
-    obj = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]], np.float32)
-    out = {}
-    for c, i in zip(corners, [] if ids is None else ids.ravel(), strict=False):
-        ok, _, tvec = cv2.solvePnP(
-            obj, c.reshape(4, 2), cam.matrix, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
-        )
-        if ok:
-            out[int(i)] = float(np.linalg.norm(tvec))
+EYE = np.array([0.0, 0.0, 1.0])
+
+
+def _ranges(img: np.ndarray, cam: PinholeCamera, size_m: float) -> dict[int, float]:
+    return {s.tag_id: s.range_m for s in MarkerRanger({7: size_m}).detect(img, cam)}
+
+
+def _visible_tags(
+    cam: PinholeCamera, mk: SceneMarker, xy: tuple[float, float], yaw: float
+) -> list[tuple[np.ndarray, float]]:
+    """Truth for each tag face turned to the camera: its corners TL, TR, BR, BL (px) and the
+    distance camera -> tag centre (m)."""
+    out = []
+    for normal, corners in marker_faces((*xy, mk.height_m), mk.cube_m):
+        centre = corners.mean(axis=0)
+        tag = centre + (corners - centre) * (TAG_CELLS / (TAG_CELLS + 2 * QUIET_CELLS))
+        pc = to_camera(tag, EYE, yaw)
+        if float(normal @ (EYE - centre)) > 0 and np.all(pc[:, 2] > 0.05):
+            out.append((project(cam, pc), float(np.linalg.norm(centre - EYE))))
     return out
+
+
+def _through_h264(img: np.ndarray) -> np.ndarray:
+    """The frame as the driver sees it: libx264 (the fake Tello's settings) -> PyAV decoder."""
+    h, w = img.shape[:2]
+    enc, dec = H264Encoder(w, h, 10.0), StreamDecoder()
+    got = None
+    for i in range(3):  # a key frame, then two P frames of the same view
+        for au in enc.encode(img):
+            for dgram in packetize(au):
+                got = dec.feed(dgram, float(i)) or got
+    assert got is not None
+    return got.image
 
 
 def test_tello_intrinsics_and_the_field_of_view() -> None:
@@ -195,20 +234,82 @@ def test_tello_intrinsics_and_the_field_of_view() -> None:
     assert h == pytest.approx(55.0, abs=0.5) and v == pytest.approx(42.8, abs=0.5)
 
 
+# rendered at the dry run's 320x240 and at 640x480, through H.264 or not: the tag's range
+# within 5 % (2 % at 640x480; the tag is 21 px wide at 3 m at 320x240), its corners within 2 px
+@pytest.mark.parametrize("size,tol", [((320, 240), 0.05), ((640, 480), 0.02)])
 @pytest.mark.parametrize("distance", [1.0, 2.0, 3.0])
-def test_marker_range_on_rendered_frames(distance: float) -> None:
-    cam = PinholeCamera.tello(640, 480)
-    r = Renderer(cam)
+@pytest.mark.parametrize("h264", [False, True])
+def test_marker_detection_and_range_on_rendered_frames(size, tol, distance, h264) -> None:
+    cam = PinholeCamera.tello(*size)
+    renderer = Renderer(cam)
+    ranger = MarkerRanger({7: 0.2})
     mk = SceneMarker(7, 0.2, 1.0)
-    face = mk.cube_m / 2.0
-    # the marker straight ahead (yaw 0: +y) and, rotated, 20 deg off the axis
-    for yaw in (0.0, 20.0):
-        scene = Scene(targets=(SceneTarget((0.0, distance + face), (200, 50, 50), mk),))
-        img = r.render((0.0, 0.0, 1.0), yaw, scene)
-        ranges = _detect_range(img, cam, mk.size_m)
-        assert 7 in ranges
-        truth = float(np.hypot(distance, 0.0))  # camera -> the facing tag's centre
-        assert abs(ranges[7] - truth) < 0.03 * distance, (yaw, ranges[7], truth)
+    cases = 0
+    for off_deg, yaw in ((0.0, 0.0), (10.0, 0.0), (-15.0, 0.0), (0.0, 10.0), (10.0, 10.0)):
+        a = np.radians(off_deg)
+        xy = (distance * np.sin(a), distance * np.cos(a))  # the cube centre
+        img = renderer.render(EYE, yaw, Scene(targets=(SceneTarget(xy, (200, 50, 50), mk),)))
+        if h264:
+            img = _through_h264(img)
+        truth = _visible_tags(cam, mk, xy, yaw)
+        sightings = ranger.detect(img, cam)
+        front = max(truth, key=lambda t: np.ptp(t[0][:, 0]))  # the face most turned to us
+        assert any(np.abs(s.corners - front[0]).max() < 2.0 for s in sightings), off_deg
+        for s in sightings:
+            assert s.tag_id == 7
+            corners, dist = min(truth, key=lambda t: np.abs(t[0] - s.corners).max())
+            assert np.abs(s.corners - corners).max() < 2.0, (off_deg, yaw)
+            assert abs(s.range_m - dist) < tol * dist, (off_deg, yaw, s.range_m, dist)
+            centre = corners.mean(axis=0)
+            bearing = np.degrees(np.arctan2(centre[0] - cam.cx, cam.fx))
+            assert abs(s.bearing_deg - bearing) < 0.5
+            cases += 1
+    assert cases >= 5
+
+
+def test_a_tag_of_unknown_size_is_outlined_but_not_ranged() -> None:
+    cam = PinholeCamera.tello(320, 240)
+    img = Renderer(cam).render(
+        EYE, 0.0, Scene(targets=(SceneTarget((0.0, 1.5), (200, 50, 50), SceneMarker(9, 0.2, 1.0)),))
+    )
+    (s,) = MarkerRanger({7: 0.2}).detect(img, cam)
+    assert s.tag_id == 9 and s.range_m is None and s.side_px > 20
+    with pytest.raises(ValueError):
+        MarkerRanger({}).detect(img, PinholeCamera.tello(640, 480))
+
+
+def test_detections_reach_the_jpeg_scale_and_are_drawn_where_they_are() -> None:
+    """Detected on the decoded frame, carried in the JPEG's pixels, drawn on by the UI."""
+    cam = PinholeCamera.tello(640, 480)
+    img = Renderer(cam).render(
+        EYE, 0.0, Scene(targets=(SceneTarget((0.2, 1.5), (200, 50, 50), SceneMarker(7, 0.2, 1.0)),))
+    )
+    sightings = MarkerRanger({7: 0.2}).detect(img, cam)
+    (det,) = marker_detections(sightings, 0.5)  # a 320 px JPEG of the 640 px frame
+    assert np.allclose(np.array(det.corners), sightings[0].corners * 0.5)
+    assert det.range_m == pytest.approx(sightings[0].range_m)
+    frame = m.stamped(
+        m.VideoFrame(
+            drone="d1",
+            jpeg=b"\xff\xd8\xff\xd9",
+            width=320,
+            height=240,
+            arrived=1.0,
+            frame=1,
+            markers=[det],
+        ),
+        src="test",
+        seq=0,
+    )
+    assert m.decode(m.encode(frame), m.VideoFrame, m.DecodeStats()) == frame
+    small = cv2.resize(img, (320, 240), interpolation=cv2.INTER_AREA)
+    drawn = draw_markers(small.copy(), [det])
+    changed = np.any(drawn != small, axis=2)
+    u, v = np.round(np.array(det.corners)).astype(int).T
+    assert changed[v.clip(0, 239), u.clip(0, 319)].all()  # the outline passes every corner
+    assert changed.sum() < 0.1 * changed.size  # and the rest of the frame is left alone
+    top = int(v.min())
+    assert changed[max(top - 15, 0) : top, int(u.min()) : int(u.min()) + 40].any()  # the label
 
 
 def test_a_target_outside_the_field_of_view_is_not_seen() -> None:
@@ -216,16 +317,16 @@ def test_a_target_outside_the_field_of_view_is_not_seen() -> None:
     r = Renderer(cam)
     mk = SceneMarker(7, 0.2, 1.0)
     ahead = Scene(targets=(SceneTarget((0.0, 2.0), (200, 50, 50), mk),))
-    assert 7 in _detect_range(r.render((0, 0, 1.0), 0.0, ahead), cam, 0.2)
-    assert _detect_range(r.render((0, 0, 1.0), 90.0, ahead), cam, 0.2) == {}  # beside
-    assert _detect_range(r.render((0, 0, 1.0), 180.0, ahead), cam, 0.2) == {}  # behind
+    assert 7 in _ranges(r.render((0, 0, 1.0), 0.0, ahead), cam, 0.2)
+    assert _ranges(r.render((0, 0, 1.0), 90.0, ahead), cam, 0.2) == {}  # beside
+    assert _ranges(r.render((0, 0, 1.0), 180.0, ahead), cam, 0.2) == {}  # behind
     # the paper-experiment orbit: 0.5 m from the target, 1 m up; a marker on the ground
     # (cube centre 0.15 m) is 73 deg below the horizon, far outside the 21 deg half-FOV
     low = Scene(
         targets=(SceneTarget((0.0, 0.5 + 0.125), (200, 50, 50), SceneMarker(7, 0.2, 0.15)),)
     )
-    assert _detect_range(r.render((0, 0, 1.0), 0.0, low), cam, 0.2) == {}
+    assert _ranges(r.render((0, 0, 1.0), 0.0, low), cam, 0.2) == {}
     mast = Scene(
         targets=(SceneTarget((0.0, 0.5 + 0.125), (200, 50, 50), SceneMarker(7, 0.2, 1.0)),)
     )
-    assert 7 in _detect_range(r.render((0, 0, 1.0), 0.0, mast), cam, 0.2)
+    assert 7 in _ranges(r.render((0, 0, 1.0), 0.0, mast), cam, 0.2)

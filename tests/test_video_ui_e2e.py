@@ -1,5 +1,6 @@
 """The camera panel on the real dry run (fake Tellos streaming H.264, the driver's video process,
-the UI), in a real browser: the selected drone's frames arrive and change, with fps and age."""
+the UI), in a real browser: the selected drone's frames arrive and change, with fps and age, and
+the markers on the targets' masts are outlined and ranged on them."""
 
 from __future__ import annotations
 
@@ -14,6 +15,10 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from helpers import ui_browser as ub
 from helpers.demo_harness import DemoRun
+
+from groundstation import bus, keys
+from groundstation import messages as m
+from groundstation.scenario import scenario_source
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -40,8 +45,11 @@ CAMERA_IMAGE_JS = r"""
       }
     sig.push(s / (3 * n));
   }
+  let green = 0;  // the marker outlines' pixels (pure green, JPEG-blurred)
+  for (let k = 0; k < px.length; k += 4)
+    if (px[k + 1] > 200 && px[k] < 90 && px[k + 2] < 90) green++;
   const status = document.querySelector('.gs-video');
-  return {src: img.src, w, h, sig, status: status ? status.textContent : null};
+  return {src: img.src, w, h, sig, green, status: status ? status.textContent : null};
 }
 """
 STATUS_RE = re.compile(r"(\S+) · (\d+) fps · age ([\d.]+) s · frame (\d+)")
@@ -58,6 +66,20 @@ def status_of(shot: dict | None) -> tuple[str, int, float, int] | None:
     return mt.group(1), int(mt.group(2)), float(mt.group(3)), int(mt.group(4))
 
 
+def marker_mission(path: Path) -> Path:
+    """paper-experiment with an AprilTag cube on a mast at the 1 m flight height on each UGV."""
+    text = scenario_source("paper-experiment")[0].decode()
+    for k, tid in enumerate(("ugv1", "ugv2")):
+        text, n = re.subn(
+            rf'{{ id = "{tid}", position = (\[[^]]*\]) }}',
+            rf'{{ id = "{tid}", position = \1, marker = {{ id = {k + 1}, size_m = 0.2 }} }}',
+            text,
+        )
+        assert n == 1
+    path.write_text(text)
+    return path
+
+
 def test_camera_panel_shows_the_selected_drones_live_frames(tmp_path):
     reason = ub.chromium_missing_reason()
     if reason:
@@ -71,8 +93,11 @@ def test_camera_panel_shows_the_selected_drones_live_frames(tmp_path):
         base_octet=188,
         headless=False,
         ui_port=ui_port,
+        scenario=str(marker_mission(tmp_path / "markers.toml")),
         extra=("--video",),
     ) as run:
+        seen: list[m.VideoFrame] = []
+        sub = bus.subscribe(run.session, keys.video(run.fleet, "tello3"), m.VideoFrame, seen.append)
         assert run.wait_for(lambda r: r.phase() == "encircle", 90.0) is not None, run.output
         with sync_playwright() as pw:
             browser = ub.launch_browser(pw)
@@ -83,15 +108,20 @@ def test_camera_panel_shows_the_selected_drones_live_frames(tmp_path):
 
             shots: list[dict] = []
             deadline = time.monotonic() + 40.0
-            while time.monotonic() < deadline and len(shots) < 6:
+            while time.monotonic() < deadline and (
+                len(shots) < 6 or not any(s["green"] for s in shots)
+            ):
                 shot = camera(page)
                 st = status_of(shot)
                 if st is not None and st[0] == "tello3":
                     if not shots or shot["src"] != shots[-1]["src"]:
+                        if shot["green"] > 50 and not any(s["green"] > 50 for s in shots):
+                            page.screenshot(path=str(tmp_path / "camera-markers.png"))
                         shots.append(shot)
-                time.sleep(0.5)
+                time.sleep(0.25)
             page.screenshot(path=str(tmp_path / "camera-panel.png"))
             browser.close()
+        sub.close()
     assert len(shots) >= 6, (shots[-1:] if shots else None, run.output[-2000:])
     # the JPEGs are the bus frames (video.bus_width 320 of a 320x240 stream), not NO_VIDEO
     assert all((s["w"], s["h"]) == (320, 240) for s in shots)
@@ -108,3 +138,10 @@ def test_camera_panel_shows_the_selected_drones_live_frames(tmp_path):
     # fake Tellos render at video.fps = 10: the panel reports what the decoder hands on
     assert all(st[1] >= 3 for st in stats[1:]), stats
     assert all(st[2] < 2.0 for st in stats), stats  # the frame shown is fresh
+    # the drone's camera, yaw fixed, sees its target (and the other) part of each orbit: the
+    # video process found the tags, ranged them (0.5 m orbit, 2 m between the UGVs) ...
+    ranged = [d for f in seen for d in f.markers]
+    assert {d.id for d in ranged} >= {2}, len(seen)
+    assert all(d.range_m is not None and 0.2 < d.range_m < 6.0 for d in ranged)
+    # ... and the panel drew them: green outlines in some of the images the browser showed
+    assert any(s["green"] > 50 for s in shots), [s["green"] for s in shots]

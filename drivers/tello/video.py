@@ -15,7 +15,8 @@ process binds those ports and, per drone:
 * counts corrupt frames and decoder errors, and frames lost (H.264 frame_num gaps); after
   either it hands on nothing until the next key frame (no smeared frames);
 * publishes the newest frame at ``video.bus_rate_hz`` as a JPEG (:class:`VideoFrame`, scaled to
-  at most ``video.bus_width`` px wide) on ``gs/<fleet>/drone/<id>/video``.
+  at most ``video.bus_width`` px wide) on ``gs/<fleet>/drone/<id>/video``, with the AprilTag
+  markers found in it (on the full decoded frame; ranged when the mission gives the tag's size).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import av
 import cv2
 import numpy as np
 
+from drivers.tello.camera import MarkerRanger, MarkerSighting, PinholeCamera
 from drivers.tello.h264 import FrameNumTracker
 from drivers.tello.link import drone_addresses
 from drivers.tello.video_ports import video_streams
@@ -248,13 +250,40 @@ class VideoReceiver:
                 dec.feed(data, now)
 
 
-class VideoPublisher:
-    """The newest frame of every drone on the bus at a fixed rate (only frames not yet sent)."""
+def marker_detections(sightings: Sequence[MarkerSighting], scale: float) -> list[m.MarkerDetection]:
+    """Sightings on the decoded frame -> detections in the JPEG's pixels (`scale`: JPEG width
+    over frame width); the first MAX_MARKERS."""
+    return [
+        m.MarkerDetection(
+            id=s.tag_id,
+            corners=[[float(u) * scale, float(v) * scale] for u, v in s.corners],
+            range_m=s.range_m,
+            bearing_deg=s.bearing_deg,
+        )
+        for s in sightings[: m.MAX_MARKERS]
+    ]
 
-    def __init__(self, receiver: VideoReceiver, session, *, fleet: str, width: int, quality: int):
+
+class VideoPublisher:
+    """The newest frame of every drone on the bus at a fixed rate (only frames not yet sent),
+    with the markers `ranger` finds in it (None: no detection)."""
+
+    def __init__(
+        self,
+        receiver: VideoReceiver,
+        session,
+        *,
+        fleet: str,
+        width: int,
+        quality: int,
+        ranger: MarkerRanger | None = None,
+    ):
         self.receiver = receiver
         self.width = width
         self.quality = quality
+        self.ranger = ranger
+        self._cameras: dict[tuple[int, int], PinholeCamera] = {}
+        self.detect_cpu_s = 0.0
         self._pubs = {
             d: bus.Publisher(session, keys.video(fleet, d), m.VideoFrame, src=PROCESS)
             for d in receiver.streams
@@ -273,6 +302,7 @@ class VideoPublisher:
                 counters = (dec.decode_errors, dec.frames_lost, dec.frames_skipped, dec.datagrams)
                 fps = dec.fps(time.time())
             jpeg, w, h = jpeg_of(latest.image, self.width, self.quality)
+            markers = self._markers(latest.image, w)
             errors, lost, skipped, datagrams = counters
             ok = pub.put(
                 m.VideoFrame(
@@ -287,12 +317,25 @@ class VideoPublisher:
                     frames_lost=lost,
                     frames_skipped=skipped,
                     datagrams=datagrams,
+                    markers=markers,
                 )
             )
             self._sent[drone] = latest.index
             n += int(bool(ok))
         self.published += n
         return n
+
+    def _markers(self, image: np.ndarray, jpeg_width: int) -> list[m.MarkerDetection]:
+        if self.ranger is None:
+            return []
+        c0 = time.thread_time()
+        h, w = image.shape[:2]
+        cam = self._cameras.get((w, h))
+        if cam is None:
+            cam = self._cameras[(w, h)] = PinholeCamera.tello(w, h)
+        out = marker_detections(self.ranger.detect(image, cam), jpeg_width / w)
+        self.detect_cpu_s += time.thread_time() - c0
+        return out
 
     def close(self) -> None:
         for p in self._pubs.values():
@@ -318,8 +361,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             bus.open_session(bus_config(args, mission)) as session,
             VideoReceiver(streams, bind_host=host) as receiver,
         ):
+            sizes = {t.marker.id: t.marker.size_m for t in mission.targets if t.marker}
             pub = VideoPublisher(
-                receiver, session, fleet=fleet, width=v.bus_width, quality=v.jpeg_quality
+                receiver,
+                session,
+                fleet=fleet,
+                width=v.bus_width,
+                quality=v.jpeg_quality,
+                ranger=MarkerRanger(sizes),
             )
             token = bus.declare_alive(session, keys.alive(fleet, PROCESS))
             ports = ", ".join(f"{d}:{port}" for d, (_, port) in streams.items())
@@ -344,7 +393,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             for d, dec in receiver.decoders.items():
                 log.info(
                     "%s: %d datagrams, %d frames in, %d out, %d decode errors, %d lost, "
-                    "%d skipped; receiver CPU %.1f s",
+                    "%d skipped; receiver CPU %.1f s, marker detection CPU %.1f s",
                     d,
                     dec.datagrams,
                     dec.frames_in,
@@ -353,6 +402,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     dec.frames_lost,
                     dec.frames_skipped,
                     receiver.cpu_s,
+                    pub.detect_cpu_s,
                 )
     except GroundStationError as exc:
         print(f"tello_video: error: {exc}", file=sys.stderr)

@@ -1,4 +1,5 @@
-"""The camera panel: the selected drone's newest video frame, its frame rate and its age."""
+"""The camera panel: the selected drone's newest video frame, its frame rate and its age, with the
+markers the driver's video process found in it drawn on (outline, id, range)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,25 @@ import numpy as np
 from groundstation import messages as m
 
 NO_VIDEO = np.full((240, 320, 3), 40, np.uint8)
+MARKER_RGB = (0, 255, 0)
+
+
+def draw_markers(rgb: np.ndarray, markers: Sequence[m.MarkerDetection]) -> np.ndarray:
+    """The frame with each marker's outline and "id N R m" drawn on (in place; returned); one
+    label per tag id, on its largest face in view."""
+    labelled: set[int] = set()
+    quads = [np.round(np.array(mk.corners)).astype(np.int32) for mk in markers]
+    order = sorted(range(len(quads)), key=lambda i: -abs(cv2.contourArea(quads[i])))
+    for i in order:
+        mk, quad = markers[i], quads[i]
+        cv2.polylines(rgb, [quad], True, MARKER_RGB, 2, cv2.LINE_AA)
+        if mk.id in labelled:
+            continue
+        labelled.add(mk.id)
+        label = f"id {mk.id}" + ("" if mk.range_m is None else f" {mk.range_m:.2f} m")
+        x, y = int(quad[:, 0].min()), int(quad[:, 1].min()) - 5
+        cv2.putText(rgb, label, (x, max(y, 12)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, MARKER_RGB, 1)
+    return rgb
 
 
 def video_status_html(frame: m.VideoFrame | None, now_wall: float) -> str:
@@ -59,7 +79,7 @@ class VideoPanel:
             if img is None:
                 self.bad_jpeg += 1
             else:
-                self.image.image = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+                self.image.image = draw_markers(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), frame.markers)
                 self._shown = (drone, frame.frame)
         if status:
             self.status.content = video_status_html(frame, self._clock())
