@@ -10,7 +10,7 @@ role                  may send, besides subscribing and watching liveliness (eve
 ====================  ===========================================================================
 ``executive``         setpoints, ``exec/state``, ``exec/tick``; drone commands (query);
                       serves operator commands; token ``alive/executive``
-``driver``            telemetry, video frames; serves drone commands; tokens
+``driver``            telemetry, video frames, camera ranges; serves drone commands; tokens
                       ``alive/tello_driver``, ``alive/tello_video``, ``alive/drone/<id>``
 ``mocap``             the per-frame ``sensing``, poses and range scans; token ``alive/mocap``
 ``sim``               ``sim/mocap`` and ``sim/truth``; serves ``sim/fault``; token
@@ -81,7 +81,10 @@ def _grants(fleet: str) -> dict[str, list[tuple[tuple[str, ...], list[str]]]]:
             (("liveliness_token",), [f"{f}/alive/executive"]),
         ],
         "driver": [
-            (("put",), [f"{f}/drone/*/telemetry", f"{f}/drone/*/video"]),
+            (
+                ("put",),
+                [f"{f}/drone/*/telemetry", f"{f}/drone/*/video", f"{f}/drone/*/camera_ranges"],
+            ),
             (_SERVE, [f"{f}/drone/*/command"]),
             (
                 ("liveliness_token",),

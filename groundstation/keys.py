@@ -10,6 +10,8 @@ key                                        payload            pattern
 =========================================  =================  ==================================
 ``gs/<fleet>/drone/<id>/telemetry``        DroneTelemetry     pub/sub, driver → all
 ``gs/<fleet>/drone/<id>/setpoint``         VelocitySetpoint   pub/sub, executive → driver
+``gs/<fleet>/drone/<id>/video``            VideoFrame         pub/sub, driver's video → UI
+``gs/<fleet>/drone/<id>/camera_ranges``    CameraRanges       pub/sub, driver's video → mocap
 ``gs/<fleet>/drone/<id>/command``          DroneCommand       **query**; reply CommandAck
 ``gs/<fleet>/mocap/<body>/pose``           Pose               pub/sub, mocap driver → all
 ``gs/<fleet>/range/<drone>``               RangeScan          pub/sub, one drone's view (unused)
@@ -45,6 +47,7 @@ __all__ = [
     "all_alive",
     "all_alive_drones",
     "all_alive_processes",
+    "all_camera_ranges",
     "all_commands",
     "all_poses",
     "all_ranges",
@@ -52,6 +55,7 @@ __all__ = [
     "all_telemetry",
     "all_video",
     "audit",
+    "camera_ranges",
     "check_id",
     "command",
     "everything",
@@ -100,6 +104,11 @@ def telemetry(fleet: str, drone: str) -> str:
 def video(fleet: str, drone: str) -> str:
     """``gs/<fleet>/drone/<drone>/video`` (VideoFrame)."""
     return f"{_root(fleet)}/drone/{check_id(drone, 'drone')}/video"
+
+
+def camera_ranges(fleet: str, drone: str) -> str:
+    """``gs/<fleet>/drone/<drone>/camera_ranges`` (CameraRanges)."""
+    return f"{_root(fleet)}/drone/{check_id(drone, 'drone')}/camera_ranges"
 
 
 def setpoint(fleet: str, drone: str) -> str:
@@ -189,6 +198,11 @@ def alive_drone(fleet: str, drone: str) -> str:
 def all_telemetry(fleet: str) -> str:
     """``gs/<fleet>/drone/*/telemetry``."""
     return f"{_root(fleet)}/drone/*/telemetry"
+
+
+def all_camera_ranges(fleet: str) -> str:
+    """``gs/<fleet>/drone/*/camera_ranges``."""
+    return f"{_root(fleet)}/drone/*/camera_ranges"
 
 
 def all_video(fleet: str) -> str:

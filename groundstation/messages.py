@@ -61,6 +61,8 @@ __all__ = [
     "MISSION_PHASES",
     "REJECT_REASONS",
     "SCHEMA_VERSION",
+    "CameraRange",
+    "CameraRanges",
     "CommandAck",
     "CommandAudit",
     "DecodeStats",
@@ -313,7 +315,7 @@ class LatencyHops(msgspec.Struct, frozen=True, kw_only=True):
     """-> the rc datagram left the driver (waking its loop, the envelope, the send)."""
 
 
-class TargetRange(msgspec.Struct, frozen=True, kw_only=True):
+class TargetRange(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
     """Ranges from one drone to one target within one sample period (paper Sec. II-B)."""
 
     target: Id
@@ -322,6 +324,9 @@ class TargetRange(msgspec.Struct, frozen=True, kw_only=True):
     """The f range samples of this period, metres (drone → target distance)."""
     q: NonNeg
     """Output-noise variance of one sample, m² (the adapter's σ²; not divided by f)."""
+    bearing_deg: Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)] | None = None
+    """Camera ranges only: the target's horizontal angle from the drone's forward axis, + to the
+    right, deg (for facing it; the estimator uses the range alone, as the paper's DTSE)."""
 
 
 class Obstacle(msgspec.Struct, frozen=True, kw_only=True):
@@ -623,6 +628,36 @@ class MarkerDetection(msgspec.Struct, frozen=True, kw_only=True):
     """Horizontal angle of the tag centre from the optical axis, + to the right, deg."""
 
 
+class CameraRange(msgspec.Struct, frozen=True, kw_only=True):
+    """One target ranged by its marker in one camera frame."""
+
+    target: Id
+    """The target carrying the tag (mission `[targets.marker]`)."""
+    tag: Annotated[int, msgspec.Meta(ge=0, le=586)]
+    """Tag id."""
+    range_m: NonNeg
+    """Horizontal distance camera -> the mast's axis (the target's centre), m."""
+    q_geometry: NonNeg
+    """Variance of range_m from the detection geometry (tag size in px), m²; the frame delay's
+    share is added where the range is used."""
+    bearing_deg: Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)]
+    """Horizontal angle of the mast's axis from the optical axis, + to the right, deg."""
+    side_px: NonNeg
+    """Mean side of the tag in the decoded frame, px."""
+
+
+class CameraRanges(Message, frozen=True, kw_only=True, tag="camera_ranges"):
+    """The targets one drone's camera ranged in one decoded frame (the driver's video process,
+    every frame, also when it sees none: sensing.source = "camera")."""
+
+    drone: Id
+    arrived: NonNeg
+    """When the frame's last datagram reached the ground station, s since the Unix epoch."""
+    frame: Count
+    """The decoder's frame index."""
+    ranges: Annotated[list[CameraRange], msgspec.Meta(max_length=MAX_MARKERS)] = []
+
+
 class VideoFrame(Message, frozen=True, kw_only=True, tag="video_frame"):
     """The newest decoded camera frame of one drone, JPEG-compressed (the driver's video
     process, at the mission's video.bus_rate_hz). Bytes travel as base64 in the JSON."""
@@ -809,6 +844,7 @@ ANY_MESSAGE_TYPES: Final = (
     OperatorCommand,
     OperatorAck,
     VideoFrame,
+    CameraRanges,
 )
 """Every concrete message type."""
 
@@ -828,6 +864,7 @@ AnyMessage = (
     | OperatorCommand
     | OperatorAck
     | VideoFrame
+    | CameraRanges
 )
 
 M = TypeVar("M", bound=Message)

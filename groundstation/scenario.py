@@ -89,6 +89,11 @@ class SensingSpec(_Strict):
     samples_per_period: Annotated[int, msgspec.Meta(ge=1, le=64)] = 10  # f
     r1_m: Positive = 12.0  # communication radius
     r2_m: Positive = 6.0  # measurement radius
+    # where the ranges come from: "mocap" (computed from the targets' poses, the paper's Vicon
+    # experiment) or "camera" (each drone's camera ranging the targets' markers; video on)
+    source: Literal["mocap", "camera"] = "mocap"
+    camera_latency_s: NonNegative = 0.05  # capture -> last datagram in, before the arrival stamp
+    camera_max_age_s: Positive = 0.15  # an older camera range is not used
 
 
 class AssignmentSpec(_Strict):
@@ -346,6 +351,16 @@ def _check_consistency(sc: Scenario) -> None:
     fence = sc.safety.geofence
     if fence is not None and not all(fence[k] < fence[k + 1] for k in (0, 2, 4)):
         raise ConfigError("safety.geofence", "must be [xmin, xmax, ymin, ymax, zmin, zmax]")
+    if sc.sensing.source == "camera":
+        if not sc.video.enabled:
+            raise ConfigError("sensing.source", "camera ranging needs video.enabled = true")
+        if sc.sensing.samples_per_period != 1:
+            raise ConfigError("sensing.samples_per_period", "must be 1 with camera ranging")
+        if not any(t.marker for t in sc.targets):
+            raise ConfigError("sensing.source", "camera ranging needs a [targets.marker]")
+    tags = [t.marker.id for t in sc.targets if t.marker]
+    if len(set(tags)) != len(tags):
+        raise ConfigError("targets.marker.id", "two targets carry the same tag id")
     s = sc.safety
     if not s.land_battery_pct <= s.warn_battery_pct <= s.min_takeoff_battery_pct:
         raise ConfigError("safety.land_battery_pct", "need land <= warn <= min_takeoff battery")

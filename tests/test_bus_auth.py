@@ -33,10 +33,11 @@ PUT_KEYS = {
     "sim_truth": keys.sim_truth(FLEET),
     "operator_command": keys.operator_command(FLEET),
     "command": keys.command(FLEET, "tello1"),
+    "camera_ranges": keys.camera_ranges(FLEET, "tello1"),
 }
 MAY_PUT = {
     "executive": {"setpoint", "exec_state"},
-    "driver": {"telemetry"},
+    "driver": {"telemetry", "camera_ranges"},
     "mocap": {"pose", "range"},
     "sim": {"sim_mocap", "sim_truth"},
 }

@@ -149,7 +149,32 @@ def samples() -> list[m.Message]:
             ],
         ),
         m.VideoFrame(
-            drone="d1", jpeg=b"\xff\xd8\xff\xd9", width=320, height=240, arrived=STAMP, frame=3
+            drone="d1",
+            jpeg=b"\xff\xd8\xff\xd9",
+            width=320,
+            height=240,
+            arrived=STAMP,
+            frame=3,
+            markers=[
+                m.MarkerDetection(
+                    id=7, corners=[[1.0, 2.0], [9.0, 2.0], [9.0, 9.0], [1.0, 9.0]], range_m=0.5
+                )
+            ],
+        ),
+        m.CameraRanges(
+            drone="d1",
+            arrived=STAMP - 0.05,
+            frame=40,
+            ranges=[
+                m.CameraRange(
+                    target="t1",
+                    tag=1,
+                    range_m=0.51,
+                    q_geometry=2e-5,
+                    bearing_deg=-4.0,
+                    side_px=80.0,
+                )
+            ],
         ),
     ]
 

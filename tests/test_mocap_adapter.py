@@ -537,3 +537,35 @@ def test_adapter_process_with_the_motioncapture_mock_system(hub: tuple[int, obje
         for t in sc.targets:
             expected = math.hypot(t.position[0] - d.position[0], t.position[1] - d.position[1])
             assert ranges[t.id] == pytest.approx(expected, abs=1e-5)
+
+
+def test_camera_ranges_replace_the_mocap_ranges_while_fresh() -> None:
+    """sensing.source = "camera": a drone's newest camera ranges (not the targets' poses) go in
+    the SensingFrame, with the frame delay's and the reuse's share of the variance, until they
+    are older than camera_max_age_s; a camera that saw nothing gives no range."""
+    cfg = config(
+        samples_per_period=1,
+        range_source="camera",
+        camera_max_age_s=0.15,
+        camera_latency_s=0.05,
+        camera_speed_mps=0.3,
+        camera_reuse=2.0,
+    )
+    ad = RangeAdapter(cfg, rng=0)
+    seen = m.CameraRange(
+        target="t1", tag=1, range_m=4.2, q_geometry=1e-4, bearing_deg=-3.0, side_px=40.0
+    )
+    ghost = m.CameraRange(
+        target="nope", tag=9, range_m=1.0, q_geometry=1e-4, bearing_deg=0.0, side_px=40.0
+    )
+    ad.on_camera(m.CameraRanges(drone="d1", arrived=T0 - 0.02, frame=5, ranges=[seen, ghost]))
+    ad.on_camera(m.CameraRanges(drone="d2", arrived=T0 - 0.02, frame=5))
+    ad.on_camera(m.CameraRanges(drone="d1", arrived=T0 - 0.5, frame=1))  # older: ignored
+    scans = scans_by_drone(ad.process(scene(T0), T0))
+    (r,) = scans["d1"].ranges  # t1 from the camera (its pose says 5 m), no unknown target
+    assert r.target == "t1" and r.samples == [4.2] and r.bearing_deg == -3.0
+    assert r.q == pytest.approx((1e-4 + (0.3 * (0.02 + 0.05)) ** 2) * 2.0)
+    assert scans["d2"].ranges == []  # its camera saw nothing; t1's pose does not count
+    later = scans_by_drone(ad.process(scene(T0 + 0.2), T0 + 0.2))
+    assert later["d1"].ranges == []  # 0.22 s old: stale
+    assert ad.camera_in == 3 and ad.camera_stale >= 1

@@ -166,3 +166,18 @@ def test_compensating_the_identified_lag_restores_the_nominal_encirclement():
         assert all(r.collisions == 0 for r in runs), name
     assert np.median(p95["fitted"]) < 0.7 * np.median(p95["plain"])
     assert max(p95["fitted"]) < 0.5
+
+
+def test_camera_sensing_needs_video_single_samples_and_markers():
+    sc = load_scenario("paper-experiment-camera")
+    assert sc.sensing.source == "camera" and sc.video.enabled
+    assert all(t.marker is not None and t.marker.height_m == 1.0 for t in sc.targets)
+    for sets, field in (
+        (["video.enabled=false"], "sensing.source"),
+        (["sensing.samples_per_period=10"], "sensing.samples_per_period"),
+    ):
+        with pytest.raises(ConfigError) as exc:
+            load_scenario("paper-experiment-camera", sets)
+        assert exc.value.field == field
+    with pytest.raises(ConfigError, match="needs a"):
+        load_scenario("paper-experiment", ["sensing.source=camera", "video.enabled=true"])

@@ -141,6 +141,22 @@ class AdapterProcess:
             body: bus.Publisher(session, keys.pose(fleet, body), m.Pose, src=PROCESS_NAME)
             for body in adapter.bodies()
         }
+        self._subs = []
+        if adapter.config.range_source == "camera":  # the drones' cameras range the targets
+            self._subs.append(
+                bus.subscribe(
+                    session,
+                    keys.all_camera_ranges(fleet),
+                    m.CameraRanges,
+                    # a drone's ranges only from its own key
+                    lambda msg, key: (
+                        adapter.on_camera(msg)
+                        if key == keys.camera_ranges(fleet, msg.drone)
+                        else None
+                    ),
+                    with_key=True,
+                )
+            )
 
     def run(self, stop: threading.Event, status_every_s: float = 0.0) -> None:
         """Handle every frame on the source's own thread (no hand-off) until `stop`."""
@@ -192,6 +208,8 @@ class AdapterProcess:
         )
 
     def close(self) -> None:
+        for sub in self._subs:
+            sub.close()
         for pub in (self._frame_pub, *self._pose_pubs.values()):
             pub.close()
 

@@ -14,6 +14,16 @@ clock of its own (the processing time ``now`` is passed in). Per frame it makes 
   within r2 (centre distance minus radius), the frame listing those obstacles once;
 * ``source_stamp`` = the frame's stamp.
 
+With ``sensing.source = "camera"`` the ranges come from the drones' cameras instead (the
+driver's video process, :class:`~groundstation.messages.CameraRanges`, handed in with
+:meth:`RangeAdapter.on_camera`): each drone's newest camera ranges while they are at most
+``sensing.camera_max_age_s`` old, one sample each, with the variance
+``q = (q_geometry + (v * delay)^2) * reuse``: the detection geometry's share, the target's
+motion during the frame delay ``delay = now - arrived + sensing.camera_latency_s`` at
+``v = target_model.speed_limit_mps`` (1 m/s when unlimited), and ``reuse = max(1, rate_hz /
+video.fps)``, the ticks of the executive that may use one camera frame (so a range used twice
+counts as one). Everything else (poses, obstacles, who senses) is as with mocap ranges.
+
 :class:`AdapterOutput` also splits the frame into per-body :class:`~groundstation.messages.Pose`
 messages (the pose topics, for the UI and tools).
 
@@ -98,6 +108,14 @@ class AdapterConfig:
     """Poses implying a faster motion since the last accepted one are rejected (``jump``)."""
     stale_after_s: float = 0.1
     """A pose older than this at processing time is not used."""
+    range_source: str = "mocap"
+    """"mocap": ranges from the target poses; "camera": from :meth:`RangeAdapter.on_camera`."""
+    camera_max_age_s: float = 0.15
+    camera_latency_s: float = 0.05
+    camera_speed_mps: float = 1.0
+    """Target speed the frame delay's share of the camera range variance assumes, m/s."""
+    camera_reuse: float = 1.0
+    """Executive ticks per camera frame (>= 1): the camera variance is multiplied by it."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.r2_m) and self.r2_m > 0):
@@ -128,6 +146,11 @@ class AdapterConfig:
             samples_per_period=sc.sensing.samples_per_period,
             max_speed_mps=max_speed_mps,
             stale_after_s=stale_after_s,
+            range_source=sc.sensing.source,
+            camera_max_age_s=sc.sensing.camera_max_age_s,
+            camera_latency_s=sc.sensing.camera_latency_s,
+            camera_speed_mps=sc.target_model.speed_limit_mps or 1.0,
+            camera_reuse=max(1.0, sc.mission.rate_hz / sc.video.fps),
         )
 
 
@@ -209,6 +232,18 @@ class RangeAdapter:
             m.Obstacle(id=o.id, position=m.Vec3(x=o.x, y=o.y, z=0.0), radius=o.radius)
             for o in config.obstacles
         ]
+        self._camera: dict[str, m.CameraRanges] = {}  # newest per drone (another thread puts)
+        self.camera_in = 0
+        self.camera_used = 0
+        self.camera_stale = 0
+
+    def on_camera(self, msg: m.CameraRanges) -> None:
+        """A drone's camera ranges (any thread); the newest per drone is kept."""
+        with self._lock:
+            old = self._camera.get(msg.drone)
+            if old is None or msg.arrived >= old.arrived:
+                self._camera[msg.drone] = msg
+            self.camera_in += 1
 
     # ---- counters ------------------------------------------------------------------------------
     def rejected(self, reason: str | None = None, body: str | None = None) -> int:
@@ -227,6 +262,7 @@ class RangeAdapter:
         return {
             "frames": self.frames,
             "scans": self.scans_out,
+            "camera": {"in": self.camera_in, "used": self.camera_used, "stale": self.camera_stale},
             "scans_withheld": self.scans_withheld,
             "rejected": rej,
         }
@@ -324,9 +360,12 @@ class RangeAdapter:
                 target_xy.append(tr.xyz[:2])
         pos = np.array([p for _, _, p in drones], dtype=float).reshape(-1, 3)
         txy = np.array(target_xy, dtype=float).reshape(-1, 2)
-        samples = sense_ranges(
-            pos, txy, cfg.r2_m, cfg.range_variance, cfg.samples_per_period, self.rng
-        ).tolist()  # (drones, targets, f), NaN beyond r2
+        if cfg.range_source == "camera":
+            samples = None
+        else:
+            samples = sense_ranges(
+                pos, txy, cfg.r2_m, cfg.range_variance, cfg.samples_per_period, self.rng
+            ).tolist()  # (drones, targets, f), NaN beyond r2
         seen: list[list[int]] = [[] for _ in drones]  # per drone, the obstacles within r2
         obstacles: list[m.Obstacle] = []
         if len(cfg.obstacles):
@@ -337,11 +376,14 @@ class RangeAdapter:
         q = float(cfg.range_variance)
         sensed = []
         for k, (did, body, _) in enumerate(drones):
-            ranges = [
-                m.TargetRange(target=tid, samples=row, q=q)
-                for tid, row in zip(target_ids, samples[k], strict=True)
-                if row[0] == row[0]  # not NaN: within r2
-            ]
+            if samples is None:
+                ranges = self._camera_ranges(did, now)
+            else:
+                ranges = [
+                    m.TargetRange(target=tid, samples=row, q=q)
+                    for tid, row in zip(target_ids, samples[k], strict=True)
+                    if row[0] == row[0]  # not NaN: within r2
+                ]
             sensed.append(
                 m.SensedDrone(
                     drone=did,
@@ -351,6 +393,33 @@ class RangeAdapter:
                 )
             )
         return sensed, obstacles
+
+    def _camera_ranges(self, drone: str, now: float) -> list[m.TargetRange]:
+        """The drone's newest camera ranges while fresh, with their variance (module doc)."""
+        cfg = self.config
+        with self._lock:
+            msg = self._camera.get(drone)
+        if msg is None:
+            return []
+        age = now - msg.arrived
+        if age > cfg.camera_max_age_s:
+            self.camera_stale += 1
+            return []
+        delay = max(age, 0.0) + cfg.camera_latency_s
+        motion = (cfg.camera_speed_mps * delay) ** 2
+        known = set(cfg.targets)
+        out = [
+            m.TargetRange(
+                target=r.target,
+                samples=[r.range_m],
+                q=(r.q_geometry + motion) * cfg.camera_reuse,
+                bearing_deg=r.bearing_deg,
+            )
+            for r in msg.ranges
+            if r.target in known
+        ]
+        self.camera_used += len(out)
+        return out
 
     def _accept(self, body: str, sample: BodySample, stamp: float) -> m.SensedPose | None:
         if body not in self._body_to_drone and body not in self._body_to_target:

@@ -17,6 +17,12 @@ import numpy as np
 
 TELLO_CALIBRATION_960X720: tuple[float, float, float, float] = (921.2, 919.0, 459.9, 351.2)
 """Published Tello intrinsics at 960x720: fx, fy, cx, cy (px)."""
+AXIS_BEHIND_TAG = 0.625
+"""How far the mast's axis is behind a tag, in tag sizes: the tag (with a white border of one
+cell, 10/8 of its size) on each face of a cube centred on the mast, as the sim draws it."""
+CORNER_SIGMA_PX = 0.5
+"""Corner noise the range variance assumes: sigma(range) = range * CORNER_SIGMA_PX / side_px
+(on the sim's frames at 320x240 through H.264, 0.8-3 m: RMS 0.6 sigma, worst 2 sigma)."""
 
 
 @dataclass(frozen=True)
@@ -61,6 +67,15 @@ class MarkerSighting:
     range_m: float | None = None  # camera centre -> tag centre; None: the tag's size unknown
     bearing_deg: float | None = None  # horizontal angle of the tag centre, + right of the axis
     elevation_deg: float | None = None  # vertical angle, + above the optical axis
+    axis_range_m: float | None = None  # horizontal distance camera -> the mast's axis
+    axis_bearing_deg: float | None = None  # horizontal angle of the mast's axis, + right
+
+    @property
+    def range_variance(self) -> float | None:
+        """Variance of axis_range_m from the detection geometry (m^2): CORNER_SIGMA_PX."""
+        if self.axis_range_m is None:
+            return None
+        return (self.axis_range_m * CORNER_SIGMA_PX / max(self.side_px, 1.0)) ** 2
 
 
 class MarkerRanger:
@@ -93,11 +108,13 @@ class MarkerRanger:
             if size is None:
                 out.append(MarkerSighting(int(tag), quad, side))
                 continue
-            tvec = tag_position(quad, size, cam)
-            if tvec is None:
+            pose = tag_pose(quad, size, cam)
+            if pose is None:
                 out.append(MarkerSighting(int(tag), quad, side))
                 continue
+            rot, tvec = pose
             x, y, z = tvec
+            axis = tvec + rot @ np.array([0.0, 0.0, -AXIS_BEHIND_TAG * size])
             out.append(
                 MarkerSighting(
                     int(tag),
@@ -106,19 +123,24 @@ class MarkerRanger:
                     range_m=float(np.linalg.norm(tvec)),
                     bearing_deg=math.degrees(math.atan2(x, z)),
                     elevation_deg=math.degrees(math.atan2(-y, math.hypot(x, z))),
+                    axis_range_m=float(math.hypot(axis[0], axis[2])),  # camera y is down
+                    axis_bearing_deg=math.degrees(math.atan2(axis[0], max(axis[2], 1e-9))),
                 )
             )
         return out
 
 
-def tag_position(corners: np.ndarray, size_m: float, cam: PinholeCamera) -> np.ndarray | None:
-    """The tag centre in the camera frame (m) from its 4 image corners (TL, TR, BR, BL, px), by
-    solvePnP with SOLVEPNP_IPPE_SQUARE; None if it finds no pose in front of the camera."""
+def tag_pose(
+    corners: np.ndarray, size_m: float, cam: PinholeCamera
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The tag's rotation (tag -> camera, 3x3; tag z out of its face) and centre in the camera
+    frame (m) from its 4 image corners (TL, TR, BR, BL, px), by solvePnP with
+    SOLVEPNP_IPPE_SQUARE; None if it finds no pose in front of the camera."""
     s = size_m / 2.0
     obj = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]], np.float64)
-    ok, _, tvec = cv2.solvePnP(
+    ok, rvec, tvec = cv2.solvePnP(
         obj, np.asarray(corners, np.float64), cam.matrix, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
     )
     if not ok or not np.all(np.isfinite(tvec)) or tvec[2, 0] <= 0.0:
         return None
-    return tvec.ravel()
+    return cv2.Rodrigues(rvec)[0], tvec.ravel()

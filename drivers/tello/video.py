@@ -178,6 +178,8 @@ class VideoReceiver:
         self._thread: threading.Thread | None = None
         self.cpu_s = 0.0
         self.loop_errors = 0
+        self.on_frame: Callable[[str, DecodedFrame], None] | None = None
+        """Called on the receiver thread with each frame decoded cleanly (camera ranging)."""
 
     def open(self) -> VideoReceiver:
         try:
@@ -247,7 +249,86 @@ class VideoReceiver:
                 continue
             now = self._clock()
             with self.lock:
-                dec.feed(data, now)
+                got = dec.feed(data, now)
+            if got is not None and self.on_frame is not None:
+                self.on_frame(drone, got)
+
+
+class FrameRanging:
+    """Markers found in each drone's newest frame, found once per frame (the camera ranges and
+    the bus frames share them). Thread-safe."""
+
+    def __init__(self, ranger: MarkerRanger) -> None:
+        self.ranger = ranger
+        self._cameras: dict[tuple[int, int], PinholeCamera] = {}
+        self._last: dict[str, tuple[int, list[MarkerSighting]]] = {}
+        self._lock = threading.Lock()
+        self.cpu_s = 0.0
+        self.frames = 0
+
+    def sightings(self, drone: str, frame: DecodedFrame) -> list[MarkerSighting]:
+        with self._lock:
+            last = self._last.get(drone)
+            if last is not None and last[0] == frame.index:
+                return last[1]
+            h, w = frame.image.shape[:2]
+            cam = self._cameras.get((w, h))
+            if cam is None:
+                cam = self._cameras[(w, h)] = PinholeCamera.tello(w, h)
+        c0 = time.thread_time()
+        found = self.ranger.detect(frame.image, cam)
+        with self._lock:
+            self.cpu_s += time.thread_time() - c0
+            self.frames += 1
+            self._last[drone] = (frame.index, found)
+        return found
+
+
+class CameraRangePublisher:
+    """Per decoded frame, the targets its markers range (sensing.source = "camera"), at once:
+    one CameraRanges per frame and drone, also when it sees none. `targets`: tag id -> target."""
+
+    def __init__(self, ranging: FrameRanging, session, *, fleet: str, drones, targets):
+        self.ranging = ranging
+        self.targets = dict(targets)
+        self._pubs = {
+            d: bus.Publisher(
+                session, keys.camera_ranges(fleet, d), m.CameraRanges, src=PROCESS, express=True
+            )
+            for d in drones
+        }
+        self.published = 0
+        self.closed = False
+
+    def on_frame(self, drone: str, frame: DecodedFrame) -> None:
+        pub = self._pubs.get(drone)
+        if pub is None or self.closed:
+            return
+        best: dict[int, MarkerSighting] = {}  # a cube shows up to two faces: the larger one
+        for s in self.ranging.sightings(drone, frame):
+            if s.tag_id in self.targets and s.axis_range_m is not None:
+                if s.tag_id not in best or s.side_px > best[s.tag_id].side_px:
+                    best[s.tag_id] = s
+        ranges = [
+            m.CameraRange(
+                target=self.targets[tag],
+                tag=tag,
+                range_m=s.axis_range_m,
+                q_geometry=s.range_variance,
+                bearing_deg=s.axis_bearing_deg,
+                side_px=s.side_px,
+            )
+            for tag, s in sorted(best.items())
+        ]
+        if pub.put(
+            m.CameraRanges(drone=drone, arrived=frame.arrived, frame=frame.index, ranges=ranges)
+        ):
+            self.published += 1
+
+    def close(self) -> None:
+        self.closed = True
+        for p in self._pubs.values():
+            p.close()
 
 
 def marker_detections(sightings: Sequence[MarkerSighting], scale: float) -> list[m.MarkerDetection]:
@@ -266,7 +347,7 @@ def marker_detections(sightings: Sequence[MarkerSighting], scale: float) -> list
 
 class VideoPublisher:
     """The newest frame of every drone on the bus at a fixed rate (only frames not yet sent),
-    with the markers `ranger` finds in it (None: no detection)."""
+    with the markers `ranging` finds in it (None: no detection)."""
 
     def __init__(
         self,
@@ -276,14 +357,12 @@ class VideoPublisher:
         fleet: str,
         width: int,
         quality: int,
-        ranger: MarkerRanger | None = None,
+        ranging: FrameRanging | None = None,
     ):
         self.receiver = receiver
         self.width = width
         self.quality = quality
-        self.ranger = ranger
-        self._cameras: dict[tuple[int, int], PinholeCamera] = {}
-        self.detect_cpu_s = 0.0
+        self.ranging = ranging
         self._pubs = {
             d: bus.Publisher(session, keys.video(fleet, d), m.VideoFrame, src=PROCESS)
             for d in receiver.streams
@@ -302,7 +381,10 @@ class VideoPublisher:
                 counters = (dec.decode_errors, dec.frames_lost, dec.frames_skipped, dec.datagrams)
                 fps = dec.fps(time.time())
             jpeg, w, h = jpeg_of(latest.image, self.width, self.quality)
-            markers = self._markers(latest.image, w)
+            markers = []
+            if self.ranging is not None:
+                found = self.ranging.sightings(drone, latest)
+                markers = marker_detections(found, w / latest.image.shape[1])
             errors, lost, skipped, datagrams = counters
             ok = pub.put(
                 m.VideoFrame(
@@ -324,18 +406,6 @@ class VideoPublisher:
             n += int(bool(ok))
         self.published += n
         return n
-
-    def _markers(self, image: np.ndarray, jpeg_width: int) -> list[m.MarkerDetection]:
-        if self.ranger is None:
-            return []
-        c0 = time.thread_time()
-        h, w = image.shape[:2]
-        cam = self._cameras.get((w, h))
-        if cam is None:
-            cam = self._cameras[(w, h)] = PinholeCamera.tello(w, h)
-        out = marker_detections(self.ranger.detect(image, cam), jpeg_width / w)
-        self.detect_cpu_s += time.thread_time() - c0
-        return out
 
     def close(self) -> None:
         for p in self._pubs.values():
@@ -362,14 +432,25 @@ def main(argv: Sequence[str] | None = None) -> int:
             VideoReceiver(streams, bind_host=host) as receiver,
         ):
             sizes = {t.marker.id: t.marker.size_m for t in mission.targets if t.marker}
+            ranging = FrameRanging(MarkerRanger(sizes))
             pub = VideoPublisher(
                 receiver,
                 session,
                 fleet=fleet,
                 width=v.bus_width,
                 quality=v.jpeg_quality,
-                ranger=MarkerRanger(sizes),
+                ranging=ranging,
             )
+            camera = None
+            if mission.sensing.source == "camera":
+                camera = CameraRangePublisher(
+                    ranging,
+                    session,
+                    fleet=fleet,
+                    drones=streams,
+                    targets={t.marker.id: t.id for t in mission.targets if t.marker},
+                )
+                receiver.on_frame = camera.on_frame
             token = bus.declare_alive(session, keys.alive(fleet, PROCESS))
             ports = ", ".join(f"{d}:{port}" for d, (_, port) in streams.items())
             print(
@@ -388,12 +469,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                         next_t = time.monotonic() + period
                     stop.wait(max(0.0, next_t - time.monotonic()))
             finally:
+                receiver.on_frame = None
                 pub.close()
+                if camera is not None:
+                    camera.close()
                 token.undeclare()
             for d, dec in receiver.decoders.items():
                 log.info(
                     "%s: %d datagrams, %d frames in, %d out, %d decode errors, %d lost, "
-                    "%d skipped; receiver CPU %.1f s, marker detection CPU %.1f s",
+                    "%d skipped; receiver CPU %.1f s (decode and camera ranging), marker "
+                    "detection CPU %.1f s over %d frames",
                     d,
                     dec.datagrams,
                     dec.frames_in,
@@ -402,7 +487,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     dec.frames_lost,
                     dec.frames_skipped,
                     receiver.cpu_s,
-                    pub.detect_cpu_s,
+                    ranging.cpu_s,
+                    ranging.frames,
                 )
     except GroundStationError as exc:
         print(f"tello_video: error: {exc}", file=sys.stderr)

@@ -5,6 +5,12 @@ tick gets its `now` (and the wall time for stamps), and randomness comes from a 
 generator. `tick` returns what the node must send (setpoints, drone commands, the state), so the
 live node (`node.py`), a re-run and the tests all drive the same code.
 
+With camera ranging (`sensing.source = "camera"`) the drones turn on the spot in the assign
+phase until CBAA, which needs ranges, gives every target its pair (or takeoff_timeout_s has
+passed), and then each flying drone with a target is turned to face it (`_face_targets`; the
+bearings and headings come in the SensingFrame, so a re-run makes the same turns): `yaw_rates`
+of the tick output, the AS control law leaves yaw free.
+
 Phases: idle -> connect -> preflight -> takeoff -> assign -> encircle -> land -> done; any ->
 failsafe on an emergency stop (latched until reset). With `auto` the mission walks the phases by
 itself and lands after `mission.duration_s` of encirclement; otherwise the operator's commands
@@ -23,6 +29,7 @@ import numpy as np
 from groundstation import messages as m
 from groundstation.algorithms.cbaa import NO_TARGET
 from groundstation.algorithms.dtse import RangeFrame
+from groundstation.algorithms.heading import face_target_yaw_rate, heading_of_quaternion
 from groundstation.executive.failsafes import check_drones, still_down
 from groundstation.executive.metrics import RunRecord
 from groundstation.pipeline import EncirclementPipeline
@@ -30,6 +37,9 @@ from groundstation.scenario import Scenario
 
 RESEND_S = 1.0  # failsafe land / emergency re-sent this often until acknowledged
 TRUTH_WINDOW_S = 0.5  # a target pose older than this is not the truth any more
+SCAN_DPS = 20.0  # camera ranging: drones turn at this rate (CCW) to find the targets' markers
+ASSIGN_MEMORY_S = 6.0  # camera ranging: CBAA uses ranges seen this recently while turning
+FACE_MEMORY_S = 0.5  # camera ranging: a drone faces where a camera saw its target this recently
 
 
 @dataclass(frozen=True)
@@ -52,6 +62,7 @@ class TickOutput:
     flying: np.ndarray | None = None
     now: float = 0.0
     wall: float = 0.0
+    yaw_rates: dict[str, float] = field(default_factory=dict)  # drone -> deg/s CCW (camera)
 
 
 @dataclass(frozen=True)
@@ -84,6 +95,16 @@ class ExecutiveCore:
         self.drone_ids = [d.id for d in mission.drones]
         self.target_ids = [t.id for t in mission.targets]
         self.target_bodies = {t.body_name: j for j, t in enumerate(mission.targets)}
+        self.drone_bodies = {d.body_name: i for i, d in enumerate(mission.drones)}
+        self.face_targets = mission.sensing.source == "camera"
+        self.heading = np.full(len(mission.drones), np.nan)  # ENU rad, from the mocap
+        self.target_start = np.array([t.position for t in mission.targets], float)
+        self.bearing = np.full((len(mission.drones), len(mission.targets)), np.nan)  # camera, rad
+        # camera: where each drone last saw each target (world xy from range, bearing and the
+        # drone's heading; for facing and assigning, never for the estimate), its range, when
+        self.seen_xy = np.full((len(mission.drones), len(mission.targets), 2), np.nan)
+        self.seen_range = np.full((len(mission.drones), len(mission.targets)), np.nan)
+        self.seen_at = np.full((len(mission.drones), len(mission.targets)), -np.inf)
         self.n, self.m = len(self.drone_ids), len(self.target_ids)
         self.f = mission.sensing.samples_per_period
         self.safety = mission.safety
@@ -143,6 +164,12 @@ class ExecutiveCore:
         for pose in frame.poses:
             if pose.body in self.target_bodies and not pose.occluded:
                 self.inputs.target_truth[pose.body] = (now, _FromFrame(pose, *header))
+            elif self.face_targets and pose.body in self.drone_bodies and not pose.occluded:
+                q = pose.orientation
+                if q is not None:
+                    self.heading[self.drone_bodies[pose.body]] = heading_of_quaternion(
+                        q.w, q.x, q.y, q.z
+                    )
 
     def on_telemetry(self, tm: m.DroneTelemetry, now: float) -> None:
         prev = self.inputs.telemetry.get(tm.drone)
@@ -262,8 +289,13 @@ class ExecutiveCore:
         elif self.phase == "assign":
             for i in range(self.n):
                 self.pipeline.set_available(i, bool(flying[i] and fresh[i]))
-            result = self.pipeline.assign(self.pos, frame, self.rng)
+            seen = self._assign_frame(frame, now) if self.face_targets else frame
+            result = self.pipeline.assign(self.pos, seen, self.rng)
             self.cbaa_rounds = result.rounds
+            if result.uncovered and self.face_targets and in_phase < ms.takeoff_timeout_s:
+                # camera ranging: the drones turn on the spot until their cameras see enough
+                # for every target to get its pair
+                return self._output(setpoint, stamp, hops, flying, now, wall)
             if result.uncovered:
                 self._warn(
                     "CBAA: uncovered targets "
@@ -286,9 +318,18 @@ class ExecutiveCore:
             if not flying.any() and in_phase > 0.5:
                 self._set_phase("done", now)
 
+        return self._output(setpoint, stamp, hops, flying, now, wall)
+
+    def _output(self, setpoint, stamp, hops, flying, now, wall) -> TickOutput:
         setpoints: dict[str, tuple[float, float, float]] = {}
+        yaw_rates: dict[str, float] = {}
         if self.phase in ("encircle", "assign"):  # otherwise drivers hover on their own
             self.last_setpoint = setpoint
+            yaw = None
+            if self.face_targets and self.phase == "assign":
+                yaw = np.full(self.n, SCAN_DPS)
+            elif self.face_targets:
+                yaw = self._face_targets(setpoint, now)
             for i, d in enumerate(self.drone_ids):
                 if flying[i]:
                     setpoints[d] = (
@@ -296,8 +337,66 @@ class ExecutiveCore:
                         float(setpoint[i, 1]),
                         float(setpoint[i, 2]),
                     )
+                    if yaw is not None:
+                        yaw_rates[d] = float(yaw[i])
         commands, self._commands = self._commands, []
-        return TickOutput(setpoints, stamp, commands, hops, flying=flying, now=now, wall=wall)
+        return TickOutput(
+            setpoints,
+            stamp,
+            commands,
+            hops,
+            flying=flying,
+            now=now,
+            wall=wall,
+            yaw_rates=yaw_rates,
+        )
+
+    def _saw(self, i: int, j: int, bearing: float, rng: float, got: float) -> None:
+        self.bearing[i, j] = bearing
+        if np.isfinite(self.heading[i]):
+            world = self.heading[i] - bearing  # the camera's bearing is + to the right (CW)
+            self.seen_xy[i, j] = self.pos[i, :2] + rng * np.array([np.cos(world), np.sin(world)])
+            self.seen_range[i, j] = rng
+            self.seen_at[i, j] = got
+
+    def _assign_frame(self, frame: RangeFrame, now: float) -> RangeFrame:
+        """Camera ranging: the frame for CBAA with each drone's newest range to each target of
+        the last ASSIGN_MEMORY_S (the drones turn, each sees part of the room at a time)."""
+        recent = (now - self.seen_at <= ASSIGN_MEMORY_S) & ~np.isfinite(frame.samples[:, :, 0])
+        samples = frame.samples.copy()
+        samples[recent] = self.seen_range[recent][:, None]
+        return RangeFrame(samples=samples, drone_xy=frame.drone_xy, q=frame.q)
+
+    def _face_targets(self, setpoint: np.ndarray, now: float) -> np.ndarray:
+        """(N,) yaw rates turning each drone with a target toward it (0 for the others): toward
+        where its camera sees the target this tick; else where some drone's camera saw it
+        within FACE_MEMORY_S; else its estimate (or where it was last seen, or its start)."""
+        est = self.pipeline.estimator
+        target_xy = np.full((self.n, 2), np.nan)
+        target_v = np.zeros((self.n, 2))
+        heading = self.heading.copy()
+        for j, pair in enumerate(self.pipeline.pairs):
+            last = int(np.argmax(self.seen_at[:, j]))  # the drone that saw j last
+            for i in pair:
+                if i < 0:
+                    continue
+                if est.initialised[j]:
+                    target_v[i] = est.eta[j, 2:]
+                if now - self.seen_at[last, j] <= FACE_MEMORY_S:
+                    target_xy[i] = self.seen_xy[last, j]
+                elif est.initialised[j]:
+                    target_xy[i] = est.eta[j, :2]
+                elif np.isfinite(self.seen_xy[last, j, 0]):
+                    target_xy[i] = self.seen_xy[last, j]
+                else:
+                    target_xy[i] = self.target_start[j]
+                seen = self.bearing[i, j]
+                if np.isfinite(seen) and np.all(np.isfinite(target_xy[i])):
+                    # the camera's bearing (+ right): the heading that makes the estimate's
+                    # direction err as much as the seen target does, so the law turns to it
+                    r = target_xy[i] - self.pos[i, :2]
+                    heading[i] = np.arctan2(r[1], r[0]) + seen
+        return face_target_yaw_rate(self.pos[:, :2], heading, target_xy, setpoint[:, :2], target_v)
 
     def account(self, out: TickOutput) -> None:
         """The second half of the tick `out` came from: the run record (errors, estimator
@@ -352,6 +451,7 @@ class ExecutiveCore:
         here (wall s; None: no fresh data)."""
         samples = np.full((self.n, self.m, self.f), np.nan)
         q = np.zeros(self.n)
+        self.bearing[:] = np.nan
         fresh = np.zeros(self.n, dtype=bool)
         oldest: tuple[float, _FromFrame] | None = None
         tindex = {t: j for j, t in enumerate(self.target_ids)}
@@ -371,7 +471,9 @@ class ExecutiveCore:
                 j = tindex.get(tr.target)
                 if j is not None and len(tr.samples) == self.f:
                     samples[i, j] = tr.samples
-                    q[i] = tr.q
+                    q[i] = max(q[i], tr.q)  # one q per drone: the largest of its ranges
+                    if tr.bearing_deg is not None:
+                        self._saw(i, j, np.radians(tr.bearing_deg), tr.samples[0], got)
         frame = RangeFrame(samples=samples, drone_xy=self.pos[:, :2].copy(), q=q)
         if oldest is None:
             return frame, fresh, wall, None

@@ -147,6 +147,7 @@ class Executive:
                     vx=vx,
                     vy=vy,
                     vz=vz,
+                    yaw_rate_dps=out.yaw_rates.get(d, 0.0),
                     source_stamp=out.setpoint_stamp,
                     sample_received_s=arrived,
                     frame_published_s=published,
