@@ -189,6 +189,7 @@ class VideoSpec(_Strict):
     jpeg_quality: Annotated[int, msgspec.Meta(ge=10, le=100)] = 70
     port_base: Annotated[int, msgspec.Meta(ge=1025, le=65535)] = 11111
     # drone i streams to host:(port_base + i), set with SDK 3.0 `port <state> <video>`
+    stamp_frames: bool = False  # dry run: fake Tellos draw the render time into the frame's top
 
 
 class SafetySpec(_Strict):

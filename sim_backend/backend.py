@@ -303,6 +303,7 @@ class SimWorld:
                 width=v.width,
                 height=v.height,
                 fps=v.fps,
+                stamp=v.stamp_frames,
             )
 
     @property

@@ -69,6 +69,36 @@ def packetize(access_unit: bytes, size: int = DATAGRAM_BYTES) -> list[bytes]:
     return [access_unit[i : i + size] for i in range(0, len(access_unit), size)]
 
 
+STAMP_BITS = 32
+STAMP_ROWS_PX = 12
+
+
+def stamp_frame(rgb: np.ndarray, wall_s: float) -> np.ndarray:
+    """Draw `wall_s` (ms mod 2^32) as a strip of 32 black/white cells, most significant bit
+    first, between a white and a black guard cell, across the frame's top STAMP_ROWS_PX rows
+    (in place; returned). For the glass-to-glass bench: the browser reads it back."""
+    cell = rgb.shape[1] // (STAMP_BITS + 2)
+    ms = int(wall_s * 1000.0) % (1 << STAMP_BITS)
+    rgb[:STAMP_ROWS_PX, :] = 128
+    bits = [1] + [(ms >> (STAMP_BITS - 1 - k)) & 1 for k in range(STAMP_BITS)] + [0]
+    for k, b in enumerate(bits):
+        rgb[:STAMP_ROWS_PX, k * cell : (k + 1) * cell] = 255 if b else 0
+    return rgb
+
+
+def read_stamp(rgb: np.ndarray) -> int | None:
+    """The ms stamp :func:`stamp_frame` drew (after compression), or None if the guards fail."""
+    cell = rgb.shape[1] // (STAMP_BITS + 2)
+    row = rgb[STAMP_ROWS_PX // 2, :, :].astype(float).mean(axis=1)
+    levels = [row[k * cell + cell // 4 : (k + 1) * cell - cell // 4].mean() for k in range(34)]
+    if levels[0] < 170 or levels[-1] > 85:
+        return None
+    ms = 0
+    for v in levels[1:-1]:
+        ms = (ms << 1) | int(v > 128)
+    return ms
+
+
 class VideoStreamer:
     """One thread streaming every fake whose video is on. `pose_of(i)` gives (position, yaw) of
     drone i; `scene_of(i)` what drone i's camera can see (the others' bodies included)."""
@@ -84,11 +114,13 @@ class VideoStreamer:
         fps: float = 10.0,
         gop: int | None = None,
         clock: Callable[[], float] = time.monotonic,
+        stamp: bool = False,
     ) -> None:
         self.drones = list(drones)
         self.pose_of = pose_of
         self.scene_of = scene_of
         self.fps = fps
+        self.stamp = stamp  # draw the render time into each frame (glass-to-glass bench)
         self.gop = gop or max(1, round(fps))  # a key frame per second
         self.camera = PinholeCamera.tello(width, height)
         self._renderer = Renderer(self.camera)
@@ -131,7 +163,10 @@ class VideoStreamer:
                 self._encoders.pop(i, None)  # a new stream starts with a key frame
                 continue
             pos, yaw = self.pose_of(i)
+            rendered = time.time()
             rgb = self._renderer.render(pos, yaw, self.scene_of(i))
+            if self.stamp:
+                stamp_frame(rgb, rendered)
             enc = self._encoders.get(i)
             if enc is None:
                 enc = H264Encoder(self.camera.width, self.camera.height, self.fps, self.gop)

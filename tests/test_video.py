@@ -34,7 +34,7 @@ from sim_backend.camera import (
     to_camera,
 )
 from sim_backend.fake_tello import FakeTelloFleet
-from sim_backend.video import H264Encoder, VideoStreamer, packetize
+from sim_backend.video import H264Encoder, VideoStreamer, packetize, read_stamp, stamp_frame
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -330,3 +330,19 @@ def test_a_target_outside_the_field_of_view_is_not_seen() -> None:
         targets=(SceneTarget((0.0, 0.5 + 0.125), (200, 50, 50), SceneMarker(7, 0.2, 1.0)),)
     )
     assert 7 in _ranges(r.render((0, 0, 1.0), 0.0, mast), cam, 0.2)
+
+
+def test_the_render_stamp_survives_h264_and_jpeg() -> None:
+    """The glass-to-glass bench's clock in the frame: drawn by the fake, read back after the
+    stream's H.264 and the bus's JPEG."""
+    cam = PinholeCamera.tello(320, 240)
+    img = Renderer(cam).render(EYE, 0.0, SCENE)
+    t = 1_765_000_123.456
+    stamp_frame(img, t)
+    seen = _through_h264(img)
+    jpeg, _, _ = jpeg_of(seen, 320, 70)
+    back = cv2.cvtColor(
+        cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB
+    )
+    assert read_stamp(back) == int(t * 1000) % 2**32
+    assert read_stamp(Renderer(cam).render(EYE, 0.0, SCENE)) is None  # no strip: no stamp
