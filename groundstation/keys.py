@@ -14,12 +14,13 @@ key                                        payload            pattern
 ``gs/<fleet>/drone/<id>/camera_ranges``    CameraRanges       pub/sub, driver's video → mocap
 ``gs/<fleet>/drone/<id>/command``          DroneCommand       **query**; reply CommandAck
 ``gs/<fleet>/mocap/<body>/pose``           Pose               pub/sub, mocap driver → all
-``gs/<fleet>/range/<drone>``               RangeScan          pub/sub, one drone's view (unused)
 ``gs/<fleet>/sensing``                     SensingFrame       pub/sub, range adapter → executive
 ``gs/<fleet>/exec/state``                  ExecutiveState     pub/sub, executive → UI
 ``gs/<fleet>/exec/tick``                   ExecutiveTick      pub/sub, executive → recorder
 ``gs/<fleet>/operator/command``            OperatorCommand    **query**; reply OperatorAck
 ``gs/<fleet>/audit/<command key rest>``    CommandAudit       pub/sub, requester → recorders
+``gs/<fleet>/replay/control``              ReplayControl      pub/sub, UI timeline → replay
+``gs/<fleet>/replay/status``               ReplayStatus       pub/sub, replay → UI timeline
 ``gs/<fleet>/alive/<process>``             (none)             liveliness token per process
 ``gs/<fleet>/alive/drone/<id>``            (none)             liveliness token per linked drone
 =========================================  =================  ==================================
@@ -50,7 +51,6 @@ __all__ = [
     "all_camera_ranges",
     "all_commands",
     "all_poses",
-    "all_ranges",
     "all_setpoints",
     "all_telemetry",
     "all_video",
@@ -63,7 +63,8 @@ __all__ = [
     "id_from_key",
     "operator_command",
     "pose",
-    "range_scan",
+    "replay_control",
+    "replay_status",
     "sensing",
     "setpoint",
     "sim_fault",
@@ -126,11 +127,6 @@ def pose(fleet: str, body: str) -> str:
     return f"{_root(fleet)}/mocap/{check_id(body, 'body')}/pose"
 
 
-def range_scan(fleet: str, drone: str) -> str:
-    """``gs/<fleet>/range/<drone>`` (RangeScan)."""
-    return f"{_root(fleet)}/range/{check_id(drone, 'drone')}"
-
-
 def sensing(fleet: str) -> str:
     """``gs/<fleet>/sensing`` (SensingFrame: every pose and range of one mocap frame)."""
     return f"{_root(fleet)}/sensing"
@@ -165,6 +161,16 @@ def sim_fault(fleet: str) -> str:
 def operator_command(fleet: str) -> str:
     """``gs/<fleet>/operator/command``: queryable; OperatorCommand in, OperatorAck back."""
     return f"{_root(fleet)}/operator/command"
+
+
+def replay_control(fleet: str) -> str:
+    """``gs/<fleet>/replay/control`` (ReplayControl): the UI's timeline to a replay."""
+    return f"{_root(fleet)}/replay/control"
+
+
+def replay_status(fleet: str) -> str:
+    """``gs/<fleet>/replay/status`` (ReplayStatus): where a replay is."""
+    return f"{_root(fleet)}/replay/status"
 
 
 def audit(command_key: str) -> str | None:
@@ -225,11 +231,6 @@ def all_poses(fleet: str) -> str:
     return f"{_root(fleet)}/mocap/*/pose"
 
 
-def all_ranges(fleet: str) -> str:
-    """``gs/<fleet>/range/*``."""
-    return f"{_root(fleet)}/range/*"
-
-
 def all_alive(fleet: str) -> str:
     """``gs/<fleet>/alive/**``: processes and drones."""
     return f"{_root(fleet)}/alive/**"
@@ -256,8 +257,8 @@ def everything(fleet: str) -> str:
 def id_from_key(fleet: str, key: str) -> str | None:
     """The drone, body or process id in a concrete key of `fleet`, or None if it is not one.
 
-    ``gs/f/drone/d1/telemetry`` → ``d1``; ``gs/f/mocap/b/pose`` → ``b``; ``gs/f/range/d1`` →
-    ``d1``; ``gs/f/alive/executive`` → ``executive``; ``gs/f/alive/drone/d1`` → ``d1``.
+    ``gs/f/drone/d1/telemetry`` → ``d1``; ``gs/f/mocap/b/pose`` → ``b``;
+    ``gs/f/alive/executive`` → ``executive``; ``gs/f/alive/drone/d1`` → ``d1``.
     """
     parts = str(key).split("/")
     if len(parts) < 4 or parts[0] != PREFIX or parts[1] != fleet:
@@ -267,8 +268,6 @@ def id_from_key(fleet: str, key: str) -> str | None:
     if rest[0] == "drone" and len(rest) == 3 and rest[2] in ("telemetry", "setpoint", "command"):
         candidate = rest[1]
     elif rest[0] == "mocap" and len(rest) == 3 and rest[2] == "pose":
-        candidate = rest[1]
-    elif rest[0] == "range" and len(rest) == 2:
         candidate = rest[1]
     elif rest[0] == "alive" and len(rest) == 2:
         candidate = rest[1]

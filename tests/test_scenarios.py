@@ -34,14 +34,16 @@ def test_nine_targets_have_eighteen_drones_all_paired():
     assert r.cbaa_converged and r.uncovered == [] and r.spares == []
 
 
-def test_obstacles_scenario_has_no_collisions_over_20_seeds():
+def test_obstacles_scenario_has_no_collisions_along_the_paths_over_20_seeds():
+    # Judged along the double integrator's paths (8 points a period, u held), not only at the
+    # sample instants: 5,018 events over these seeds before the braking filter, now 0.
     sc = load_scenario("paper-sec5-obstacles")
     r_safe = sc.controller.r_safe_m
     for seed in range(20):
         r = run_scenario(sc, seed=seed)
-        assert r.collisions == 0, seed
-        assert r.min_separation_m >= 2 * r_safe, seed
-        assert r.min_obstacle_clearance_m >= r_safe, seed
+        assert r.along_path.collisions == 0, seed
+        assert r.along_path.min_sep >= 2 * r_safe, seed
+        assert r.along_path.min_clear >= r_safe, seed
 
 
 def test_experiment_meets_the_papers_as_figure_on_every_seed():
@@ -113,16 +115,29 @@ def test_nan_position_and_too_few_drones_are_named():
 
 def test_double_integrator_paths_are_checked_between_samples():
     # Two drones swap places in one period: clear at both sample instants, they meet halfway.
-    from groundstation.sim import _Clearance
+    from groundstation.clearance import Clearance
 
     start = np.array([[-1.0, 0.0, 2.0], [1.0, 0.0, 2.0]])
     s = np.linspace(0.0, 1.0, 9)[:, None, None]
     path = start[None] * (1 - s) + start[::-1][None] * s  # (9, 2, 3)
-    sampled, along = _Clearance(2), _Clearance(2)
-    sampled.add(path[[0, -1]], np.zeros((0, 2)), np.zeros(0), 0.2)
-    along.add(path, np.zeros((0, 2)), np.zeros(0), 0.2)
+    sampled, along = (Clearance(2, np.zeros((0, 2)), np.zeros(0), 0.2) for _ in range(2))
+    sampled.add(path[[0, -1]])
+    along.add(path)
     assert (sampled.collisions, sampled.min_sep) == (0, 2.0)
     assert along.collisions == 1 and along.min_sep == pytest.approx(0.0)
+
+
+def test_one_collision_rule_per_period_3d_and_unknown_drones_skipped():
+    from groundstation.clearance import Clearance
+
+    c = Clearance(3, np.array([[0.0, 5.0]]), np.array([0.5]), 0.2)
+    p = np.array([[0.0, 0.0, 1.0], [0.3, 0.0, 1.0], [np.nan, np.nan, np.nan]])
+    c.add(np.stack([p, p]))  # the close pair in both samples of one period: one event
+    assert (c.collisions, c.min_sep) == (1, pytest.approx(0.3))
+    c.add(p + np.array([0.0, 0.0, 1.0]) * [[0], [1], [0]])  # 1 m above: 3-D, clear
+    assert c.collisions == 1
+    c.add(np.array([[0.0, 4.4, 1.0], [3.0, 0.0, 1.0], [np.nan, 0.0, 1.0]]))  # 0.1 m from a pillar
+    assert (c.collisions, c.min_clear) == (2, pytest.approx(0.1))
 
 
 def test_report_says_what_did_the_avoiding():
@@ -132,14 +147,15 @@ def test_report_says_what_did_the_avoiding():
     av = r["avoidance"]
     assert av["filter_interventions"] > 0 and av["filter_mean_correction_mps"] > 0
     assert av["interaction_steps"] + av["repulsion_steps"] > 0
-    assert r["along_path"]["collisions"] >= r["collisions"]
+    assert r["along_path"]["collisions"] == r["collisions"] == 0
 
 
 def test_lost_targets_are_searched_for_and_found_again():
     # paper-sec5 with the pair-only DTSE: tracks are lost (the cross-baseline error outgrows
-    # r2); their pairs search where the target can be. Measured over seeds 0-9: 0.93 of the
+    # r2); their pairs search where the target can be. Measured over seeds 0-9: 0.97 of the
     # steady-state estimates within r2 of the truth (0.74 when the pairs circled the last
-    # estimate), worst final error 12.6 m (21 m before). Not yet the issue's 0.95 per target.
+    # estimate, 0.93 before the braking filter), worst final error 3.5 m (21 m, then 12.6 m).
+    # Not yet the issue's 0.95 per target on every seed (seed 13's worst target: 0.43).
     sc = load_scenario("paper-sec5")
     within, finals = [], []
     for seed in range(10):
@@ -148,8 +164,20 @@ def test_lost_targets_are_searched_for_and_found_again():
         within.append(np.mean(err < sc.sensing.r2_m))
         finals.append(err[-1].max())
         assert r.track_lost.any(axis=0).sum() <= len(sc.targets)
-    assert np.mean(within) >= 0.88
-    assert max(finals) < 15.0
+    assert np.mean(within) >= 0.93
+    assert max(finals) < 8.0
+
+
+def test_the_identified_lag_keeps_slow_vehicles_apart_along_their_paths():
+    # Vehicles with lag 0.7 s: the separation filter predicts their paths with the mission's
+    # lag_s. Told 0.25 s (not identified), seeds 3 and 13 of 0-19 collide along the paths (4 and
+    # 2 events); told the identified 0.7 s, none does, compensated or not.
+    slow = "simulation.vehicle_lag_s=0.7"
+    wrong = load_scenario("paper-experiment", [slow])
+    fitted = load_scenario("paper-experiment", [slow, "vehicle.lag_s=0.7"])
+    assert run_scenario(wrong, seed=3).along_path.collisions > 0
+    for seed in range(20):
+        assert run_scenario(fitted, seed=seed).along_path.collisions == 0, seed
 
 
 def test_compensating_the_identified_lag_restores_the_nominal_encirclement():

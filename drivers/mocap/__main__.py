@@ -6,7 +6,7 @@ overrides it, e.g. ``--source sim`` for the dry run of a hardware mission, ``--s
 libmotioncapture's mock system holding the mission's start poses), runs them through
 :class:`~drivers.mocap.adapter.RangeAdapter` and publishes, per frame, first the
 SensingFrame on ``keys.sensing(fleet)`` (the executive's and the Tello driver's input), then a
-Pose per body on ``keys.pose(fleet, body)`` (for the UI and tools). No per-drone RangeScans: the
+Pose per body on ``keys.pose(fleet, body)`` (for the UI and tools). No per-drone range messages: the
 frame holds them, and 20 more messages a frame cost the adapter about 0.75 ms of CPU.
 
 Rate: ``--rate-hz`` (default ``mission.mocap_rate_hz``) caps the publish rate without adding
@@ -42,7 +42,7 @@ from drivers.mocap.sources import (
 from groundstation import bus, keys
 from groundstation import messages as m
 from groundstation.errors import ConfigError, GroundStationError
-from groundstation.process import bus_config, stop_on_signals
+from groundstation.process import add_bus_arguments, bus_config, stop_on_signals
 from groundstation.scenario import Scenario, load_scenario
 
 log = logging.getLogger("drivers.mocap")
@@ -55,19 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m drivers.mocap",
         description="Mocap range adapter: poses in, per-drone range scans out (Zenoh).",
     )
-    ap.add_argument("--mission", required=True, help="mission TOML file or scenario name")
-    ap.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="override (repeatable)"
-    )
-    ap.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="Zenoh hub (peer) or router (client) endpoint; repeatable (default: mission [bus])",
-    )
-    ap.add_argument("--bus-mode", choices=("peer", "client"), help="default: mission bus.mode")
-    ap.add_argument("--fleet", help="key prefix gs/<fleet>/ (default: mission.fleet)")
+    add_bus_arguments(ap)
     ap.add_argument("--seed", type=int, default=0, help="seed of the range noise")
     ap.add_argument(
         "--source",
@@ -241,12 +229,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     adapter = RangeAdapter(config, args.seed)
     try:
         with bus.open_session(cfg) as session:
-            token = bus.declare_alive(session, keys.alive(fleet, PROCESS_NAME))
+            token = None
             system = sc.mocap.system if args.source == "mission" else args.source
             source = make_source(sc, session, fleet, system)
             proc = AdapterProcess(sc, session, source, adapter, fleet=fleet, rate_hz=rate)
             try:
                 with source:
+                    # Up: the launcher waits for this token (the source opened).
+                    token = bus.declare_alive(session, keys.alive(fleet, PROCESS_NAME))
                     print(
                         f"mocap ready: source {system}, {len(sc.drones)} drones, "
                         f"{len(sc.targets)} targets, fleet {fleet}, up to {rate:g} Hz",
@@ -258,8 +248,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 proc.close()
                 if args.status_every > 0:
                     proc.log_status()
-                with contextlib.suppress(Exception):
-                    token.undeclare()
+                if token is not None:
+                    with contextlib.suppress(Exception):
+                        token.undeclare()
     except ConfigError as exc:
         print(f"mocap: error: {exc}", file=sys.stderr)
         return 2

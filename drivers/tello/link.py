@@ -1,22 +1,15 @@
 """Tello fleet link: every drone of a fleet in one process, through djitellopy 2.5.0 (unchanged).
 
-What djitellopy gives and what this module replaces
----------------------------------------------------
-djitellopy keeps process-wide module globals: one command socket (`client_socket`, bound to
-`('', 8889)`), a `drones` dict keyed by IP, and two receiver threads started by the first
-`Tello()`. Its traps, and the guard here:
+What djitellopy gives and what this link does instead (its set-up: :mod:`djitellopy_guard`):
 
 * Bind address. The wildcard bind collides with fake Tellos on `127.0.0.N:8889`. `open()` binds
   the command socket itself (to `127.0.0.1` when every drone address is loopback, else the
-  wildcard; port configurable, the drone replies to whatever port sent) and, before the first
-  `Tello` is made, assigns it to `djitellopy.tello.client_socket` with
-  `threads_initialized = True`, so djitellopy never binds its own sockets or starts its threads.
-  That is the only djitellopy setup (module globals, unavoidable); `close()` undoes it. One link
-  per process at a time.
+  wildcard; port configurable, the drone replies to whatever port sent) and hands it to
+  djitellopy; `close()` undoes that. One link per process at a time.
 * Receiver threads that die on one malformed packet (`except Exception: break`). They are
-  never started; this module runs one receiver thread (a `selectors` loop over the command and
-  state sockets) that validates every datagram (`parse_state_fields`), counts and drops bad
-  ones, and feeds good state into djitellopy's `drones[ip]['state']` so `Tello.get_*()` works.
+  never started; this link runs one receiver thread (a `selectors` loop over the command and
+  state sockets) that validates every datagram (:func:`sdk.parse_state_fields`), counts and drops
+  bad ones, and feeds good state into djitellopy's `drones[ip]['state']` so `Tello.get_*()` works.
 * `send_command_with_return` returns an error *string* on timeout, polls every 0.1 s, only takes
   int timeouts (`@enforce_types`) and never clears replies, so a late reply is taken for the
   next command. Requests here use djitellopy's `Tello.send_command_without_return` to send and
@@ -24,9 +17,10 @@ djitellopy keeps process-wide module globals: one command socket (`client_socket
   Stale replies: the buffer is cleared before each send; a command that timed out (or a
   fire-and-forget keepalive) leaves an "owed" reply, and the next request on that drone first
   waits (at most `stale_window_s`) for it and discards it; a reply that does not fit the command
-  (e.g. `ok` to `battery?`, or `unknown command: <other>`) is discarded too.
+  (:func:`sdk.reply_fits`: e.g. `ok` to `battery?`, or `unknown command: <other>`) is discarded.
 * `send_rc_control` silently drops rc within 1 ms of the previous one and rejects numpy ints;
-  `send_rc` here casts to int, clamps to -100..100 and turns NaN/inf into a hover.
+  `send_rc` here casts to int, clamps to -100..100 and turns NaN/inf into a hover
+  (:mod:`sticks`).
 
 Units and frames: world frame x east, y north, z up (m, m/s); yaw as the Tello reports it
 (deg, clockwise positive, 0 = power-on heading, assumed to be world +y). Angular rates given to
@@ -40,7 +34,6 @@ import collections
 import ipaddress
 import logging
 import math
-import re
 import selectors
 import socket
 import threading
@@ -48,283 +41,24 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
-import djitellopy.tello as _djt
-import numpy as np
 from djitellopy import Tello
 
-from groundstation.errors import (
-    CommandRejected,
-    CommandTimeout,
-    ConfigError,
-    GroundStationError,
-    LinkError,
+from drivers.tello import djitellopy_guard
+from drivers.tello.addresses import choose_bind_host
+from drivers.tello.sdk import (
+    OK,
+    TelloState,
+    format_port,
+    format_rc,
+    is_failure,
+    parse_state_fields,
+    reply_fits,
 )
-
-if TYPE_CHECKING:
-    from groundstation.scenario import Scenario
+from drivers.tello.sticks import to_stick, velocity_to_rc
+from groundstation.errors import CommandRejected, CommandTimeout, ConfigError, LinkError
 
 log = logging.getLogger(__name__)
-
-MILLI_G_TO_MPS2 = 9.80665e-3
-TOF_OUT_OF_RANGE_CM = 6553
-# Serialises the process-wide djitellopy setup (its module globals) between links.
-_DJITELLOPY_SETUP_LOCK = threading.Lock()
-
-# ---- state packet parsing ----------------------------------------------------------------------
-_INT_RANGES: dict[str, tuple[int, int]] = {
-    "mid": (-2, 8),
-    "x": (-10000, 10000),
-    "y": (-10000, 10000),
-    "z": (-10000, 10000),
-    "pitch": (-180, 180),
-    "roll": (-180, 180),
-    "yaw": (-360, 360),
-    "vgx": (-1000, 1000),
-    "vgy": (-1000, 1000),
-    "vgz": (-1000, 1000),
-    "templ": (-50, 150),
-    "temph": (-50, 150),
-    "tof": (0, 65535),
-    "h": (-10000, 10000),
-    "bat": (0, 100),
-    "time": (0, 10_000_000),
-}
-_FLOAT_RANGES: dict[str, tuple[float, float]] = {
-    "baro": (-1000.0, 10000.0),
-    "agx": (-20000.0, 20000.0),
-    "agy": (-20000.0, 20000.0),
-    "agz": (-20000.0, 20000.0),
-}
-_REQUIRED = frozenset(
-    "pitch roll yaw vgx vgy vgz templ temph tof h bat baro time agx agy agz".split()
-)
-_INT_RE = re.compile(r"[+-]?\d+")
-_MPRY_RE = re.compile(r"[+-]?\d+,[+-]?\d+,[+-]?\d+")
-MAX_STATE_BYTES = 1024
-
-
-def parse_state_fields(data: bytes) -> dict[str, int | float | str] | None:
-    """Validate one state datagram; the fields with djitellopy's types, or None if malformed.
-
-    Malformed: not ASCII, a field without `:`, an unknown or repeated key, a missing SDK key
-    (mid/x/y/z/mpry are optional: SDK 1.3 drones omit them), a non-numeric, non-finite or
-    out-of-range value.
-    """
-    if not data or len(data) > MAX_STATE_BYTES:
-        return None
-    try:
-        text = data.decode("ascii").strip()
-    except UnicodeDecodeError:
-        return None
-    fields: dict[str, int | float | str] = {}
-    for part in text.split(";"):
-        part = part.strip()
-        if not part:
-            continue
-        key, sep, value = part.partition(":")
-        if not sep or key in fields:
-            return None
-        if key in _INT_RANGES:
-            if not _INT_RE.fullmatch(value):
-                return None
-            iv = int(value)
-            lo, hi = _INT_RANGES[key]
-            if not lo <= iv <= hi:
-                return None
-            fields[key] = iv
-        elif key in _FLOAT_RANGES:
-            try:
-                fv = float(value)
-            except ValueError:
-                return None
-            lo_f, hi_f = _FLOAT_RANGES[key]
-            if not (math.isfinite(fv) and lo_f <= fv <= hi_f):
-                return None
-            fields[key] = fv
-        elif key == "mpry":
-            if not _MPRY_RE.fullmatch(value):
-                return None
-            fields[key] = value
-        else:
-            return None
-    if not _REQUIRED <= fields.keys():
-        return None
-    return fields
-
-
-@dataclass(frozen=True, slots=True)
-class TelloState:
-    """One validated state packet in SI units.
-
-    Velocities are in the drone's power-on frame, NED-like (vgx forward, vgy right, vgz down);
-    `velocity_world_mps` maps them to the world frame assuming the drone was powered on facing
-    world +y. Accelerations: body (forward, right, down) specific force, m/s^2 (~(0, 0, -9.8)
-    at rest).
-    """
-
-    received_at: float  # link clock (s)
-    pitch_deg: float
-    roll_deg: float
-    yaw_deg: float  # clockwise positive, 0 = power-on heading
-    vgx_mps: float
-    vgy_mps: float
-    vgz_mps: float
-    temp_low_c: float
-    temp_high_c: float
-    tof_m: float | None  # None: out of range
-    height_m: float  # above the takeoff point
-    battery_pct: float
-    baro_m: float
-    motor_time_s: float
-    accel_mps2: tuple[float, float, float]
-    mission_pad_id: int  # -2: detection off, -1: none seen
-    mission_pad_xyz_m: tuple[float, float, float] | None
-
-    @classmethod
-    def from_fields(cls, f: Mapping[str, int | float | str], received_at: float) -> TelloState:
-        mid = int(f.get("mid", -2))
-        pad = (
-            (float(f["x"]) / 100.0, float(f["y"]) / 100.0, float(f["z"]) / 100.0)
-            if mid >= 0 and {"x", "y", "z"} <= f.keys()
-            else None
-        )
-        tof = int(f["tof"])
-        return cls(
-            received_at=received_at,
-            pitch_deg=float(f["pitch"]),
-            roll_deg=float(f["roll"]),
-            yaw_deg=float(f["yaw"]),
-            vgx_mps=float(f["vgx"]) / 10.0,
-            vgy_mps=float(f["vgy"]) / 10.0,
-            vgz_mps=float(f["vgz"]) / 10.0,
-            temp_low_c=float(f["templ"]),
-            temp_high_c=float(f["temph"]),
-            tof_m=None if tof >= TOF_OUT_OF_RANGE_CM else tof / 100.0,
-            height_m=float(f["h"]) / 100.0,
-            battery_pct=float(f["bat"]),
-            baro_m=float(f["baro"]),
-            motor_time_s=float(f["time"]),
-            accel_mps2=(
-                float(f["agx"]) * MILLI_G_TO_MPS2,
-                float(f["agy"]) * MILLI_G_TO_MPS2,
-                float(f["agz"]) * MILLI_G_TO_MPS2,
-            ),
-            mission_pad_id=mid,
-            mission_pad_xyz_m=pad,
-        )
-
-    def age_s(self, now: float) -> float:
-        """Seconds since this packet arrived (now on the link clock)."""
-        return now - self.received_at
-
-    @property
-    def velocity_world_mps(self) -> tuple[float, float, float]:
-        """(east, north, up) m/s, assuming the power-on heading was world +y."""
-        return (self.vgy_mps, self.vgx_mps, -self.vgz_mps)
-
-    @property
-    def temp_c(self) -> float:
-        return 0.5 * (self.temp_low_c + self.temp_high_c)
-
-
-def parse_state_packet(data: bytes, received_at: float) -> TelloState | None:
-    """Validate and convert one state datagram; None if malformed."""
-    fields = parse_state_fields(data)
-    return None if fields is None else TelloState.from_fields(fields, received_at)
-
-
-# ---- reply matching ----------------------------------------------------------------------------
-_QUERY_REPLY = {
-    "battery?": re.compile(r"\d+"),
-    "speed?": re.compile(r"\d+(\.\d+)?"),
-    "time?": re.compile(r"\d+s"),
-    "height?": re.compile(r"-?\d+dm"),
-    "temp?": re.compile(r"-?\d+~-?\d+C"),
-    "attitude?": re.compile(r"pitch:.*"),
-    "baro?": re.compile(r"-?\d+(\.\d+)?"),
-    "acceleration?": re.compile(r"agx:.*"),
-    "tof?": re.compile(r"\d+mm"),
-    "wifi?": re.compile(r"\d+"),
-    "sdk?": re.compile(r"\d+"),
-    "sn?": re.compile(r"(?=.*[A-Za-z])[A-Za-z0-9]+"),
-}
-
-
-def _is_failure(reply: str) -> bool:
-    low = reply.lower()
-    return low.startswith(("error", "unknown command", "out of range"))
-
-
-def reply_fits(command: str, reply: str) -> bool:
-    """Could `reply` be the drone's answer to `command`? (Used to discard stale replies.)"""
-    low = reply.lower()
-    if low.startswith("unknown command"):
-        echoed = reply.partition(":")[2].strip()
-        return echoed in ("", command.strip())
-    if _is_failure(reply):
-        return True
-    verb = command.split()[0]
-    if verb.endswith("?"):
-        pattern = _QUERY_REPLY.get(verb)
-        if pattern is not None:
-            return pattern.fullmatch(reply) is not None and low != "ok"
-        return low != "ok"
-    return low == "ok"
-
-
-# ---- rc ----------------------------------------------------------------------------------------
-def to_stick(value: object) -> int | None:
-    """One rc value as a Python int clamped to -100..100; None if NaN/inf.
-
-    Accepts Python and numpy ints and floats (floats are rounded); anything else is a TypeError.
-    """
-    if isinstance(value, bool | np.bool_):
-        raise TypeError("rc value must be a number, got bool")
-    if isinstance(value, int | np.integer):
-        x = int(value)
-    elif isinstance(value, float | np.floating):
-        f = float(value)
-        if not math.isfinite(f):
-            return None
-        x = round(f)
-    else:
-        raise TypeError(f"rc value must be a number, got {type(value).__name__}")
-    return max(-100, min(100, x))
-
-
-def velocity_to_rc(
-    vx: float,
-    vy: float,
-    vz: float,
-    yaw_rate_dps: float = 0.0,
-    *,
-    yaw_deg: float = 0.0,
-    stick_per_mps: float = 100.0,
-    stick_per_mps_z: float = 100.0,
-    stick_per_dps: float = 1.0,
-) -> tuple[int, int, int, int] | None:
-    """World velocity (m/s, x east, y north, z up) and yaw rate (deg/s, counter-clockwise
-    positive) -> rc (a right, b forward, c up, d clockwise), for a drone at Tello yaw `yaw_deg`.
-
-    Saturation keeps the horizontal direction (both horizontal sticks scaled together).
-    None if any input is not finite.
-    """
-    vals = (float(vx), float(vy), float(vz), float(yaw_rate_dps), float(yaw_deg))
-    if not all(math.isfinite(v) for v in vals):
-        return None
-    psi = math.radians(vals[4])
-    v_right = vals[0] * math.cos(psi) - vals[1] * math.sin(psi)
-    v_fwd = vals[0] * math.sin(psi) + vals[1] * math.cos(psi)
-    a = v_right * stick_per_mps
-    b = v_fwd * stick_per_mps
-    m = max(abs(a), abs(b))
-    if m > 100.0:
-        a, b = a * 100.0 / m, b * 100.0 / m
-    c = max(-100.0, min(100.0, vals[2] * stick_per_mps_z))
-    d = max(-100.0, min(100.0, -vals[3] * stick_per_dps))
-    return (round(a), round(b), round(c), round(d))
 
 
 # ---- per-drone bookkeeping ---------------------------------------------------------------------
@@ -353,15 +87,6 @@ class _Owed:
     deadline: float  # time.monotonic
 
 
-@dataclass(frozen=True, slots=True)
-class _Target:
-    vx: float
-    vy: float
-    vz: float
-    yaw_rate_dps: float
-    set_at: float  # link clock
-
-
 class _Drone:
     def __init__(self, drone_id: str, ip: str) -> None:
         self.id = drone_id
@@ -373,7 +98,6 @@ class _Drone:
         self.owed: collections.deque[_Owed] = collections.deque(maxlen=64)
         self.state: TelloState | None = None
         self.flying = False
-        self.target: _Target | None = None
         self.last_command_at = -math.inf
         self.interrupts = 0  # emergencies sent past a request in flight
         self.last_rtt_ms: float | None = None
@@ -398,7 +122,6 @@ class TelloFleetLink:
         retries: int = 2,
         stale_window_s: float = 1.0,
         keepalive_interval_s: float = 5.0,
-        target_timeout_s: float = 1.0,
         stick_per_mps: float = 100.0,
         stick_per_mps_z: float = 100.0,
         stick_per_dps: float = 1.0,
@@ -437,7 +160,6 @@ class TelloFleetLink:
         self.retries = int(retries)
         self.stale_window_s = float(stale_window_s)
         self.keepalive_interval_s = float(keepalive_interval_s)
-        self.target_timeout_s = float(target_timeout_s)
         self.stick_per_mps = float(stick_per_mps)
         self.stick_per_mps_z = float(stick_per_mps_z)
         self.stick_per_dps = float(stick_per_dps)
@@ -483,11 +205,13 @@ class TelloFleetLink:
         cmd.setblocking(False)
         st.setblocking(False)
         try:
-            self._install_djitellopy(cmd)
+            tellos = djitellopy_guard.install(cmd, self._by_ip, self._drone_port)
         except BaseException:
             cmd.close()
             st.close()
             raise
+        for d in self._drones.values():
+            d.tello = tellos[d.ip]
         self._cmd_sock, self._state_sock = cmd, st
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
@@ -496,36 +220,6 @@ class TelloFleetLink:
         self._rx_thread = threading.Thread(target=self._rx_loop, name="tello-link-rx", daemon=True)
         self._rx_thread.start()
         return self
-
-    def _install_djitellopy(self, cmd_sock: socket.socket) -> None:
-        with _DJITELLOPY_SETUP_LOCK:
-            if getattr(_djt, "threads_initialized", False):
-                raise LinkError(
-                    "djitellopy is already set up in this process (another TelloFleetLink or "
-                    "a bare Tello()); only one link per process"
-                )
-            _djt.client_socket = cmd_sock
-            _djt.threads_initialized = True  # Tello() must not bind sockets or start threads
-            try:
-                for d in self._drones.values():
-                    tello = Tello(host=d.ip)
-                    tello.address = (d.ip, self._drone_port)
-                    d.tello = tello
-            except BaseException:
-                self._uninstall_djitellopy(locked=True)
-                raise
-
-    def _uninstall_djitellopy(self, locked: bool = False) -> None:
-        if not locked:
-            with _DJITELLOPY_SETUP_LOCK:
-                self._uninstall_djitellopy(locked=True)
-            return
-        for d in self._drones.values():
-            _djt.drones.pop(d.ip, None)
-            d.tello = None
-        if hasattr(_djt, "client_socket"):
-            del _djt.client_socket
-        _djt.threads_initialized = False
 
     def close(self) -> None:
         """Stop the receiver, close the sockets, undo the djitellopy setup. Does not land."""
@@ -539,7 +233,9 @@ class TelloFleetLink:
         for d in self._drones.values():
             with d.cond:
                 d.cond.notify_all()
-        self._uninstall_djitellopy()
+        djitellopy_guard.uninstall(self._by_ip)
+        for d in self._drones.values():
+            d.tello = None
         for s in (self._cmd_sock, self._state_sock, self._wake_r, self._wake_w):
             if s is not None:
                 s.close()
@@ -661,7 +357,6 @@ class TelloFleetLink:
             log.warning("%s: land not acknowledged, but its state shows it on the ground", d.id)
         with d.cond:
             d.flying = False
-            d.target = None
 
     def _wait_grounded(self, d: _Drone, timeout_s: float) -> bool:
         def grounded() -> bool:
@@ -681,7 +376,6 @@ class TelloFleetLink:
         d = self._drone(drone_id)
         with d.cond:
             d.flying = False
-            d.target = None
         if d.request_lock.locked():
             log.warning("%s: emergency while a request is in flight: sent immediately", d.id)
             with d.cond:
@@ -696,7 +390,7 @@ class TelloFleetLink:
             raise ValueError(f"not a read command: {question!r}")
         d = self._drone(drone_id)
         reply = self._request(d, question, self.command_timeout_s)
-        if _is_failure(reply):
+        if is_failure(reply):
             with d.cond:
                 d.n["rejected"] += 1
             raise CommandRejected(f"{d.id}: {question!r} answered {reply!r}")
@@ -709,7 +403,7 @@ class TelloFleetLink:
         `streamon` (it would stream to 11111, where every such drone's stream would mix)."""
         d = self._drone(drone_id)
         state_port = self.state_address[1]
-        self._command(d, f"port {state_port} {int(video_port)}", self.command_timeout_s)
+        self._command(d, format_port(state_port, video_port), self.command_timeout_s)
         self._command(d, "streamon", self.command_timeout_s)
 
     def stop_video(self, drone_id: str) -> None:
@@ -725,9 +419,6 @@ class TelloFleetLink:
 
     def land_all(self, ids: Iterable[str] | None = None) -> dict[str, LinkError | None]:
         return self._for_all(self.land, ids)
-
-    def emergency_all(self, ids: Iterable[str] | None = None) -> dict[str, LinkError | None]:
-        return self._for_all(self.emergency, ids)
 
     # ---- rc ----------------------------------------------------------------------------------
     def send_rc(self, drone_id: str, a: object, b: object, c: object, d: object) -> float:
@@ -746,7 +437,7 @@ class TelloFleetLink:
                 "%s: non-finite rc %r replaced by a hover", drone_id, (a, b, c, d)
             )
             vals = [0, 0, 0, 0]
-        t = self._send(drone, "rc {} {} {} {}".format(*vals))
+        t = self._send(drone, format_rc(*vals))  # type: ignore[arg-type]
         with drone.cond:
             drone.n["rc_sent"] += 1
         return t
@@ -779,39 +470,6 @@ class TelloFleetLink:
             return self.send_rc(drone_id, math.nan, 0, 0, 0)
         return self.send_rc(drone_id, *rc)
 
-    def set_velocity_target(
-        self, drone_id: str, vx: float, vy: float, vz: float, yaw_rate_dps: float = 0.0
-    ) -> None:
-        """Latest velocity setpoint (world, m/s, deg/s) that rc_tick()/run_rc_loop() send."""
-        d = self._drone(drone_id)
-        with d.cond:
-            d.target = _Target(float(vx), float(vy), float(vz), float(yaw_rate_dps), self._clock())
-
-    def clear_velocity_target(self, drone_id: str) -> None:
-        d = self._drone(drone_id)
-        with d.cond:
-            d.target = None
-
-    def rc_tick(self, now: float | None = None) -> int:
-        """Send each flying drone's velocity target once (a hover if it is older than
-        `target_timeout_s`). Returns how many rc were sent."""
-        now = self._clock() if now is None else now
-        sent = 0
-        for d in self._drones.values():
-            with d.cond:
-                flying, target = d.flying, d.target
-            if not flying or target is None:
-                continue
-            try:
-                if now - target.set_at > self.target_timeout_s:
-                    self.send_rc(d.id, 0, 0, 0, 0)
-                else:
-                    self.send_velocity(d.id, target.vx, target.vy, target.vz, target.yaw_rate_dps)
-                sent += 1
-            except LinkError as exc:
-                log.warning("%s: rc not sent: %s", d.id, exc)
-        return sent
-
     def keepalive(self, now: float | None = None) -> list[str]:
         """Keep flying drones from auto-landing (15 s without a command).
 
@@ -839,23 +497,6 @@ class TelloFleetLink:
             finally:
                 d.request_lock.release()
         return served
-
-    def run_rc_loop(self, stop_event: threading.Event, rate_hz: float = 20.0) -> None:
-        """Until stop_event: rc_tick() and keepalive() at a fixed rate (paced in real time)."""
-        period = 1.0 / rate_hz
-        next_t = time.monotonic()
-        while not stop_event.is_set():
-            try:
-                self.rc_tick()
-                self.keepalive()
-            except Exception:  # the loop must not die
-                log.exception("rc loop error")
-            next_t += period
-            wait = next_t - time.monotonic()
-            if wait < 0.0:
-                next_t = time.monotonic()
-                wait = 0.0
-            stop_event.wait(wait)
 
     # ---- internals ---------------------------------------------------------------------------
     def _drone(self, drone_id: str) -> _Drone:
@@ -886,7 +527,7 @@ class TelloFleetLink:
 
     def _command(self, d: _Drone, command: str, timeout_s: float) -> None:
         reply = self._request(d, command, timeout_s)
-        if reply.lower() != "ok":
+        if reply.lower() != OK:
             with d.cond:
                 d.n["rejected"] += 1
             raise CommandRejected(f"{d.id}: {command!r} answered {reply!r}")
@@ -1064,26 +705,4 @@ class TelloFleetLink:
             d.state = st
             d.n["state_ok"] += 1
             d.cond.notify_all()
-        entry = _djt.drones.get(d.ip)
-        if entry is not None:
-            entry["state"] = fields  # what Tello.get_battery() etc. read
-
-
-def choose_bind_host(ips: Iterable[str]) -> str:
-    """'127.0.0.1' if every drone address is loopback, '' (wildcard) if none is."""
-    kinds = {ipaddress.IPv4Address(ip).is_loopback for ip in ips}
-    if kinds == {True}:
-        return "127.0.0.1"
-    if kinds == {False}:
-        return ""
-    raise ConfigError("drones", "mixes loopback and network addresses; use one link per kind")
-
-
-def drone_addresses(mission: Scenario, loopback_base: int | None) -> dict[str, str]:
-    """id -> IPv4. Dry run: 127.0.0.(base + i) like the fake Tellos; else the mission's."""
-    if loopback_base is not None:
-        return {d.id: f"127.0.0.{loopback_base + i}" for i, d in enumerate(mission.drones)}
-    missing = [f"drones[{i}].address" for i, d in enumerate(mission.drones) if not d.address]
-    if missing:
-        raise GroundStationError(f"{missing[0]}: every drone needs an address for a real flight")
-    return {d.id: d.address for d in mission.drones}  # type: ignore[misc]
+        djitellopy_guard.feed_state(d.ip, fields)
