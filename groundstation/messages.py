@@ -61,6 +61,8 @@ __all__ = [
     "MISSION_PHASES",
     "REJECT_REASONS",
     "SCHEMA_VERSION",
+    "CameraRange",
+    "CameraRanges",
     "CommandAck",
     "CommandAudit",
     "DecodeStats",
@@ -72,6 +74,7 @@ __all__ = [
     "InvalidMessage",
     "LatencyHops",
     "LinkCounters",
+    "MarkerDetection",
     "Message",
     "Obstacle",
     "OperatorAck",
@@ -116,6 +119,9 @@ MAX_ASSIGNED_DRONES: Final = 256
 
 MAX_JPEG_BYTES: Final = 150_000
 """Largest JPEG in a VideoFrame (base64 on the wire: 4/3 of it, under MAX_PAYLOAD_BYTES)."""
+
+MAX_MARKERS: Final = 32
+"""Most marker detections carried by one :class:`VideoFrame`."""
 
 MAX_TEXT: Final = 128
 """Longest free-text string (characters)."""
@@ -337,7 +343,7 @@ class Incident(msgspec.Struct, frozen=True, kw_only=True):
     "hovered, re-synced: encircle", ...)."""
 
 
-class TargetRange(msgspec.Struct, frozen=True, kw_only=True):
+class TargetRange(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
     """Ranges from one drone to one target within one sample period (paper Sec. II-B)."""
 
     target: Id
@@ -346,6 +352,9 @@ class TargetRange(msgspec.Struct, frozen=True, kw_only=True):
     """The f range samples of this period, metres (drone → target distance)."""
     q: NonNeg
     """Output-noise variance of one sample, m² (the adapter's σ²; not divided by f)."""
+    bearing_deg: Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)] | None = None
+    """Camera ranges only: the target's horizontal angle from the drone's forward axis, + to the
+    right, deg (for facing it; the estimator uses the range alone, as the paper's DTSE)."""
 
 
 class Obstacle(msgspec.Struct, frozen=True, kw_only=True):
@@ -618,6 +627,52 @@ class ExecutiveState(Message, frozen=True, kw_only=True, tag="exec_state"):
     """Same, worst drone's 99th percentile, ms."""
 
 
+class MarkerDetection(msgspec.Struct, frozen=True, kw_only=True):
+    """A fiducial marker (AprilTag 36h11) the driver's video process found in a frame."""
+
+    id: Annotated[int, msgspec.Meta(ge=0, le=586)]
+    """Tag id."""
+    corners: Annotated[
+        list[Annotated[list[float], msgspec.Meta(min_length=2, max_length=2)]],
+        msgspec.Meta(min_length=4, max_length=4),
+    ]
+    """The tag's corners TL, TR, BR, BL as [u, v] px in the frame's JPEG (u right, v down)."""
+    range_m: NonNeg | None = None
+    """Camera -> tag centre (solvePnP, IPPE square), m; None when the tag's size is unknown."""
+    bearing_deg: Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)] | None = None
+    """Horizontal angle of the tag centre from the optical axis, + to the right, deg."""
+
+
+class CameraRange(msgspec.Struct, frozen=True, kw_only=True):
+    """One target ranged by its marker in one camera frame."""
+
+    target: Id
+    """The target carrying the tag (mission `[targets.marker]`)."""
+    tag: Annotated[int, msgspec.Meta(ge=0, le=586)]
+    """Tag id."""
+    range_m: NonNeg
+    """Horizontal distance camera -> the mast's axis (the target's centre), m."""
+    q_geometry: NonNeg
+    """Variance of range_m from the detection geometry (tag size in px), m²; the frame delay's
+    share is added where the range is used."""
+    bearing_deg: Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)]
+    """Horizontal angle of the mast's axis from the optical axis, + to the right, deg."""
+    side_px: NonNeg
+    """Mean side of the tag in the decoded frame, px."""
+
+
+class CameraRanges(Message, frozen=True, kw_only=True, tag="camera_ranges"):
+    """The targets one drone's camera ranged in one decoded frame (the driver's video process,
+    every frame, also when it sees none: sensing.source = "camera")."""
+
+    drone: Id
+    arrived: NonNeg
+    """When the frame's last datagram reached the ground station, s since the Unix epoch."""
+    frame: Count
+    """The decoder's frame index."""
+    ranges: Annotated[list[CameraRange], msgspec.Meta(max_length=MAX_MARKERS)] = []
+
+
 class VideoFrame(Message, frozen=True, kw_only=True, tag="video_frame"):
     """The newest decoded camera frame of one drone, JPEG-compressed (the driver's video
     process, at the mission's video.bus_rate_hz). Bytes travel as base64 in the JSON."""
@@ -642,6 +697,8 @@ class VideoFrame(Message, frozen=True, kw_only=True, tag="video_frame"):
     """Frames dropped while waiting for a key frame after a loss or an error."""
     datagrams: Count = 0
     """Video datagrams received from the drone so far."""
+    markers: Annotated[list[MarkerDetection], msgspec.Meta(max_length=MAX_MARKERS)] = []
+    """Markers found in this frame (mission tag sizes give their range)."""
 
 
 class BodyState(msgspec.Struct, frozen=True, kw_only=True):
@@ -838,6 +895,7 @@ ANY_MESSAGE_TYPES: Final = (
     OperatorCommand,
     OperatorAck,
     VideoFrame,
+    CameraRanges,
     ReplayControl,
     ReplayStatus,
 )
@@ -858,6 +916,7 @@ AnyMessage = (
     | OperatorCommand
     | OperatorAck
     | VideoFrame
+    | CameraRanges
     | ReplayControl
     | ReplayStatus
 )

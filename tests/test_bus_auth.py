@@ -35,10 +35,11 @@ PUT_KEYS = {
     "command": keys.command(FLEET, "tello1"),
     "replay_control": keys.replay_control(FLEET),
     "replay_status": keys.replay_status(FLEET),
+    "camera_ranges": keys.camera_ranges(FLEET, "tello1"),
 }
 MAY_PUT = {
     "executive": {"setpoint", "exec_state"},
-    "driver": {"telemetry"},
+    "driver": {"telemetry", "camera_ranges"},
     "mocap": {"pose", "sensing"},
     "sim": {"sim_mocap", "sim_truth"},
     # A replay: only the state the UI shows (never setpoints, commands or the executive's inputs).
