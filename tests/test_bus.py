@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import queue
@@ -415,6 +416,13 @@ def test_liveliness_token_appears_and_disappears(mesh, hub_port: int) -> None:
         assert len(tokens) == 2
     left = {events.get(timeout=WAIT) for _ in range(2)}  # session closed → tokens gone
     assert left == {(keys.alive(FLEET, "executive"), False), (keys.alive_drone(FLEET, "d1"), False)}
+    # In a peer mesh a token can also arrive late over a second route (seen once in a full-suite
+    # run: both PUTs again after the DELETEs); the watch must still end up empty, with the
+    # DELETE that follows.
+    deadline = time.monotonic() + WAIT
+    while watch.current() and time.monotonic() < deadline:
+        with contextlib.suppress(queue.Empty):
+            events.get(timeout=max(0.0, deadline - time.monotonic()))
     assert watch.current() == set()
     # history=True: a late watcher sees tokens that already exist.
     token = bus.declare_alive(a, keys.alive(FLEET, "ui"))
