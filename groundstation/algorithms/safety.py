@@ -201,13 +201,15 @@ def braking_filter(
     brake = 0.5 * v
     want = out[:, :2] - brake  # v-bar = brake + lambda * want
 
+    def paths(lam: np.ndarray) -> np.ndarray:
+        # (2S, N, 2): every check point of this period and the braking one, v-bar per lambda.
+        vb = brake + lam[:, None] * want
+        return xy[None] + a[:, None, None] * vb[None] + b[:, None, None] * v[None]
+
     # Every path this filter can choose lies between the brake's (lambda = 0) and the wanted one's
     # (lambda = 1) point by point, so inside the box around both: only boxes that come within
     # the required distance can conflict.
-    ends = xy[None] + b[:, None, None] * v[None]
-    ends = np.concatenate(
-        [ends + a[:, None, None] * brake[None], ends + a[:, None, None] * out[None, :, :2]]
-    )
+    ends = np.concatenate([paths(np.zeros(n)), paths(np.ones(n))])
     lo, hi = ends.min(axis=0), ends.max(axis=0)  # (N, 2)
     ia, ib = np.triu_indices(n, 1)
     gap = np.maximum(lo[ia] - hi[ib], lo[ib] - hi[ia]).max(axis=1)
@@ -222,9 +224,8 @@ def braking_filter(
     oneed = np.minimum(d_obstacle, osurf)
 
     def violated(lam: np.ndarray) -> np.ndarray:
-        # (N,) drones in a violated constraint; paths at every check point: (2S, N, 2).
-        vb = brake + lam[:, None] * want
-        path = xy[None] + a[:, None, None] * vb[None] + b[:, None, None] * v[None]
+        # (N,) drones in a violated constraint.
+        path = paths(lam)
         bad = np.zeros(n, dtype=bool)
         if len(ia):
             hit = np.linalg.norm(path[:, ia] - path[:, ib], axis=2).min(axis=0) < need - 1e-9
