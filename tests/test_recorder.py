@@ -105,7 +105,8 @@ def test_the_recorder_queue_is_bounded_in_bytes_too(tmp_path) -> None:
         assert rec.dropped == 1
 
 
-def _telemetry(seq: int) -> bytes:
+def telemetry_payload(seq: int) -> bytes:
+    """An encoded DroneTelemetry of d1, stamped STAMP + seq / 10."""
     tm = m.DroneTelemetry(
         drone="d1",
         velocity=m.Vec3(x=0.0, y=0.0, z=0.0),
@@ -127,7 +128,9 @@ def _write(path: Path, n: int, flush_every: int) -> list[int]:
         log = McapLog(f, library="test")
         log.add_metadata("groundstation", {"mission_text": "name = 'x'"})
         for i in range(n):
-            log.add("gs/f/drone/d1/telemetry", _telemetry(i), int((STAMP + i * 0.1) * 1e9) + 5)
+            log.add(
+                "gs/f/drone/d1/telemetry", telemetry_payload(i), int((STAMP + i * 0.1) * 1e9) + 5
+            )
             if (i + 1) % flush_every == 0:
                 log.flush()
                 f.flush()
@@ -229,7 +232,7 @@ def test_bad_recordings_exit_2_with_one_line(tmp_path, make, words) -> None:
 
 def test_invalid_payloads_are_kept_apart_from_the_typed_channel(tmp_path) -> None:
     path = tmp_path / "g.mcap"
-    good = _telemetry(0)
+    good = telemetry_payload(0)
     bad_fields = json.dumps({**json.loads(good), "battery_pct": 300}).encode()
     with path.open("wb") as f:
         log = McapLog(f, library="test")

@@ -12,6 +12,7 @@ from pathlib import Path
 import msgspec
 import pytest
 from mcap.writer import Writer
+from test_recorder import STAMP, telemetry_payload
 
 from groundstation import keys
 from groundstation import messages as m
@@ -19,23 +20,8 @@ from groundstation.recorder import logfile
 from groundstation.recorder.mcap_log import McapLog
 from groundstation.recorder.replay import live_flight_tokens, load_replay
 
-STAMP = 1_700_000_000.0
 F = "f"
 META = {"fleet": F, "mission": "paper-experiment", "mission_text": "name = 'x'"}
-
-
-def _tm(seq: int) -> bytes:
-    tm = m.DroneTelemetry(
-        drone="d1",
-        velocity=m.Vec3(x=0.0, y=0.0, z=0.0),
-        height_m=1.0,
-        yaw_deg=0.0,
-        battery_pct=90,
-        temp_low_c=40.0,
-        temp_high_c=42.0,
-        link_age_s=0.05,
-    )
-    return m.encode(m.stamped(tm, src="tello_driver", seq=seq, stamp=STAMP + seq * 0.1))
 
 
 def _stamped(msg: m.Message, seq: int) -> bytes:
@@ -51,7 +37,7 @@ def _flight(path: Path, n: int = 10, flush_every: int = 0) -> list[int]:
         log.add_metadata("groundstation", {**META, "overrides": json.dumps(["a.b=1"])})
         for i in range(n):
             t = int((STAMP + i * 0.1) * 1e9)
-            log.add(keys.telemetry(F, "d1"), _tm(i), t + 2)
+            log.add(keys.telemetry(F, "d1"), telemetry_payload(i), t + 2)
             pose = m.Pose(body="d1", position=m.Vec3(x=0.1 * i, y=0.0, z=1.0))
             log.add(keys.pose(F, "d1"), _stamped(pose, i), t + 1)
             sp = m.VelocitySetpoint(drone="d1", vx=0.1, vy=0.0, vz=0.0, source_stamp=STAMP)
@@ -115,7 +101,7 @@ def _hopeless(path: Path) -> None:
 def _no_metadata(path: Path) -> None:
     with path.open("wb") as f:
         log = McapLog(f, library="test")
-        log.add(keys.telemetry(F, "d1"), _tm(0), int(STAMP * 1e9))
+        log.add(keys.telemetry(F, "d1"), telemetry_payload(0), int(STAMP * 1e9))
         log.finish()
 
 
