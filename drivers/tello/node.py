@@ -174,6 +174,15 @@ class TelloDriverNode:
         self._subs.append(
             bus.subscribe(s, keys.sensing(self.fleet), m.SensingFrame, self._on_frame)
         )
+        if self.predecessor_exit_s is not None:  # a restart: drones it adopts wait for the phase
+            self._follow_exec_phase()
+
+    def _follow_exec_phase(self) -> None:
+        """Subscribe to the executive's state (its phase decides held drones), once."""
+        if self._exec_sub is None:
+            self._exec_sub = bus.subscribe(
+                self.session, keys.exec_state(self.fleet), m.ExecutiveState, self._on_exec_state
+            )
 
     def _on_exec_state(self, st: m.ExecutiveState) -> None:
         with self.lock:
@@ -282,6 +291,12 @@ class TelloDriverNode:
             rt.landing = True
             if reason:
                 rt.failsafe = reason
+            if rt.held_since is not None:  # landed while held for re-sync: that ends the hold
+                rt.held_since = None
+                inc = rt.incident
+                if inc is not None and inc.by == "driver":
+                    outcome = f"hovered it, then landed it ({reason or 'land command'})"
+                    rt.incident = msgspec.structs.replace(inc, outcome=outcome)
         try:
             self.link.land(drone)
         finally:
@@ -561,10 +576,7 @@ class TelloDriverNode:
 
     def _hold(self, drone: str, now: float) -> None:
         """Hover a drone at once and hold it until the executive's phase says what to do."""
-        if self._exec_sub is None:
-            self._exec_sub = bus.subscribe(
-                self.session, keys.exec_state(self.fleet), m.ExecutiveState, self._on_exec_state
-            )
+        self._follow_exec_phase()
         rt = self.drones[drone]
         try:
             self.link.send_rc(drone, 0, 0, 0, 0)
