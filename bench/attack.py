@@ -42,11 +42,11 @@ def one_run(base_octet: int, drone: str = "tello1") -> dict:
         stolen = run.client_config(run.stolen_identity("groundstation.executive"))
         with bus.open_session(stolen) as session:
             pub = bus.Publisher(
-                session, keys.setpoint(run.fleet, drone), m.VelocitySetpoint, src="executive"
+                session, keys.setpoints(run.fleet), m.FleetSetpoints, src="executive"
             )
             t_end = time.monotonic() + 3.0
             while time.monotonic() < t_end:
-                sp = m.VelocitySetpoint(drone=drone, vx=50, vy=50, vz=20, source_stamp=time.time())
+                sp = m.FleetSetpoints.for_one(drone, vx=50, vy=50, vz=20, source_stamp=time.time())
                 pub.put(sp)
                 time.sleep(0.01)
         time.sleep(2.0)

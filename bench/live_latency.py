@@ -120,7 +120,7 @@ def zenoh_floor(samples: int = 2000) -> tuple[float, float]:
 
 def router_floor(samples: int = 2000) -> tuple[float, float]:
     """The same between the executive's and the driver's identities, clients of a router with
-    the launcher's ACL: a setpoint key out, a telemetry key back (both allowed)."""
+    the launcher's ACL: the setpoints key out, a telemetry key back (both allowed)."""
     port = free_port()
     ids = fresh_identities(["executive", "driver"])
     acl = access_control({role: [i.user] for role, i in ids.items()}, "bench")
@@ -135,7 +135,7 @@ def router_floor(samples: int = 2000) -> tuple[float, float]:
         bus.open_session(client("executive")) as a,
         bus.open_session(client("driver")) as b,
     ):
-        ping, pong = keys.setpoint("bench", "d1"), keys.telemetry("bench", "d1")
+        ping, pong = keys.setpoints("bench"), keys.telemetry("bench", "d1")
         return _ping_pong(a, b, ping, pong, samples)
 
 

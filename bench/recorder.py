@@ -2,8 +2,8 @@
 
 This process is the bus hub and publishes a flight's traffic with real messages at flight
 rates: a Pose per drone and per target (N/2) and the SensingFrame (every pose and every drone's
-ranges) at 100 Hz (mocap), per drone a VelocitySetpoint at 30 Hz (executive) and DroneTelemetry
-at 10 Hz; the sim's MocapFrame at 100 Hz; the ExecutiveState at 30 Hz. A real recorder process
+ranges) at 100 Hz (mocap), the fleet's FleetSetpoints at 30 Hz (executive), DroneTelemetry per
+drone at 10 Hz; the sim's MocapFrame at 100 Hz; the ExecutiveState at 30 Hz. A real recorder
 (`python -m groundstation.recorder`) records it for DURATION_S. Printed per drone count:
 messages/s and bytes/s written, the recorder's CPU % (of one core), messages lost in the
 recorder (must be 0) and on the bus before reaching it (publisher sequence gaps), and its RSS
@@ -79,10 +79,7 @@ def run(n: int) -> dict:
         bodies = drones + [f"t{j}" for j in range(targets)]
         pose = {b: bus.Publisher(s, keys.pose(FLEET, b), m.Pose, src="mocap") for b in bodies}
         sensing_pub = bus.Publisher(s, keys.sensing(FLEET), m.SensingFrame, src="mocap")
-        sp = {
-            d: bus.Publisher(s, keys.setpoint(FLEET, d), m.VelocitySetpoint, src="executive")
-            for d in drones
-        }
+        sp_pub = bus.Publisher(s, keys.setpoints(FLEET), m.FleetSetpoints, src="executive")
         tm = {
             d: bus.Publisher(s, keys.telemetry(FLEET, d), m.DroneTelemetry, src="tello_driver")
             for d in drones
@@ -139,9 +136,10 @@ def run(n: int) -> dict:
                     ],
                 )
             )
+            if k % 3 == 0:
+                setpoints = [m.VelocitySetpoint(drone=d, vx=0.1, vy=0.0, vz=0.0) for d in drones]
+                sp_pub.put(m.FleetSetpoints(setpoints=setpoints, source_stamp=now))
             for d in drones:
-                if k % 3 == 0:
-                    sp[d].put(m.VelocitySetpoint(drone=d, vx=0.1, vy=0.0, vz=0.0, source_stamp=now))
                 if k % 10 == 0:
                     tm[d].put(
                         m.DroneTelemetry(

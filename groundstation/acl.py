@@ -8,7 +8,7 @@ the fleet, so viewers watch all but can change nothing (a replay's timeline asid
 ====================  ===========================================================================
 role                  may send, besides subscribing and watching liveliness (everyone may)
 ====================  ===========================================================================
-``executive``         setpoints, ``exec/state``, ``exec/tick``; drone commands (query);
+``executive``         ``exec/setpoints``, ``exec/state``, ``exec/tick``; drone commands (query);
                       serves operator commands; token ``alive/executive``
 ``driver``            telemetry, video frames, camera ranges; serves drone commands; tokens
                       ``alive/tello_driver``, ``alive/tello_video``, ``alive/drone/<id>``
@@ -68,7 +68,7 @@ REPLAYED_STATE: Final = (
     "sim/truth",
 )
 """Keys (under ``gs/<fleet>/``) a replay republishes: what the UI shows, nothing a driver or the
-executive acts on (no setpoints, commands, sensing frames, range scans or sim mocap frames)."""
+executive acts on (no setpoints, commands, sensing frames or sim mocap frames)."""
 
 DEPLOY_USERS: Final[Mapping[str, tuple[str, ...]]] = {
     "executive": ("executive",),
@@ -104,7 +104,7 @@ def _grants(fleet: str) -> dict[str, list[tuple[tuple[str, ...], list[str]]]]:
     timeline = (("put",), [f"{f}/replay/control"])
     return {
         "executive": [
-            (("put",), [f"{f}/drone/*/setpoint", f"{f}/exec/state", f"{f}/exec/tick"]),
+            (("put",), [f"{f}/exec/setpoints", f"{f}/exec/state", f"{f}/exec/tick"]),
             (("query",), [f"{f}/drone/*/command"]),
             (("put",), [f"{f}/audit/drone/*/command"]),
             (_SERVE, [f"{f}/operator/command"]),

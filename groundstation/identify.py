@@ -56,7 +56,9 @@ class Identification:
         self.lock = threading.Lock()
         self.poses: list[tuple[float, float, float, float]] = []  # (stamp, x, y, z)
         self.pose_at = -np.inf
-        self._sub = bus.subscribe(session, keys.pose(fleet, spec.body_name), m.Pose, self._on_pose)
+        self._body = spec.body_name
+        # The sensing frame: every mocap frame (the per-body pose topic is thinned for the UI).
+        self._sub = bus.subscribe(session, keys.sensing(fleet), m.SensingFrame, self._on_frame)
         self._cmd = bus.Requester(
             session,
             keys.command(fleet, drone),
@@ -66,18 +68,19 @@ class Identification:
             timeout_s=mission.mission.takeoff_timeout_s + 5,
         )
         self._sp = bus.Publisher(
-            session, keys.setpoint(fleet, drone), m.VelocitySetpoint, src=PROCESS, express=True
+            session, keys.setpoints(fleet), m.FleetSetpoints, src=PROCESS, express=True
         )
 
     def close(self) -> None:
         self._sub.close()
 
-    def _on_pose(self, pose: m.Pose) -> None:
-        if pose.occluded:
+    def _on_frame(self, frame: m.SensingFrame) -> None:
+        pose = next((p for p in frame.poses if p.body == self._body), None)
+        if pose is None or pose.occluded:
             return
         p = pose.position
         with self.lock:
-            self.poses.append((pose.source_stamp or pose.stamp, p.x, p.y, p.z))
+            self.poses.append((pose.source_stamp or frame.source_stamp, p.x, p.y, p.z))
             self.pose_at = time.monotonic()
 
     def command(self, action: str) -> None:
@@ -88,7 +91,7 @@ class Identification:
 
     def _setpoint(self, vx: float, vy: float) -> float:
         wall = time.time()
-        self._sp.put(m.VelocitySetpoint(drone=self.drone, vx=vx, vy=vy, vz=0.0, source_stamp=wall))
+        self._sp.put(m.FleetSetpoints.for_one(self.drone, vx=vx, vy=vy, vz=0.0, source_stamp=wall))
         return wall
 
     def fly(self, stop: threading.Event) -> tuple[np.ndarray, np.ndarray]:

@@ -9,12 +9,12 @@ configuration (mission files, CLI), never from the wire.
 key                                        payload            pattern
 =========================================  =================  ==================================
 ``gs/<fleet>/drone/<id>/telemetry``        DroneTelemetry     pub/sub, driver → all
-``gs/<fleet>/drone/<id>/setpoint``         VelocitySetpoint   pub/sub, executive → driver
 ``gs/<fleet>/drone/<id>/video``            VideoFrame         pub/sub, driver's video → UI
 ``gs/<fleet>/drone/<id>/camera_ranges``    CameraRanges       pub/sub, driver's video → mocap
 ``gs/<fleet>/drone/<id>/command``          DroneCommand       **query**; reply CommandAck
 ``gs/<fleet>/mocap/<body>/pose``           Pose               pub/sub, mocap driver → all
 ``gs/<fleet>/sensing``                     SensingFrame       pub/sub, range adapter → executive
+``gs/<fleet>/exec/setpoints``              FleetSetpoints     pub/sub, executive → driver
 ``gs/<fleet>/exec/state``                  ExecutiveState     pub/sub, executive → UI
 ``gs/<fleet>/exec/tick``                   ExecutiveTick      pub/sub, executive → recorder
 ``gs/<fleet>/operator/command``            OperatorCommand    **query**; reply OperatorAck
@@ -51,7 +51,6 @@ __all__ = [
     "all_camera_ranges",
     "all_commands",
     "all_poses",
-    "all_setpoints",
     "all_telemetry",
     "all_video",
     "audit",
@@ -66,7 +65,7 @@ __all__ = [
     "replay_control",
     "replay_status",
     "sensing",
-    "setpoint",
+    "setpoints",
     "sim_fault",
     "sim_mocap",
     "sim_truth",
@@ -112,11 +111,6 @@ def camera_ranges(fleet: str, drone: str) -> str:
     return f"{_root(fleet)}/drone/{check_id(drone, 'drone')}/camera_ranges"
 
 
-def setpoint(fleet: str, drone: str) -> str:
-    """``gs/<fleet>/drone/<drone>/setpoint`` (VelocitySetpoint)."""
-    return f"{_root(fleet)}/drone/{check_id(drone, 'drone')}/setpoint"
-
-
 def command(fleet: str, drone: str) -> str:
     """``gs/<fleet>/drone/<drone>/command``: queryable; DroneCommand in, CommandAck back."""
     return f"{_root(fleet)}/drone/{check_id(drone, 'drone')}/command"
@@ -130,6 +124,11 @@ def pose(fleet: str, body: str) -> str:
 def sensing(fleet: str) -> str:
     """``gs/<fleet>/sensing`` (SensingFrame: every pose and range of one mocap frame)."""
     return f"{_root(fleet)}/sensing"
+
+
+def setpoints(fleet: str) -> str:
+    """``gs/<fleet>/exec/setpoints`` (FleetSetpoints: one message per tick for the fleet)."""
+    return f"{_root(fleet)}/exec/setpoints"
 
 
 def exec_state(fleet: str) -> str:
@@ -216,11 +215,6 @@ def all_video(fleet: str) -> str:
     return f"{_root(fleet)}/drone/*/video"
 
 
-def all_setpoints(fleet: str) -> str:
-    """``gs/<fleet>/drone/*/setpoint``."""
-    return f"{_root(fleet)}/drone/*/setpoint"
-
-
 def all_commands(fleet: str) -> str:
     """``gs/<fleet>/drone/*/command``: one queryable serving every drone of a driver."""
     return f"{_root(fleet)}/drone/*/command"
@@ -265,7 +259,7 @@ def id_from_key(fleet: str, key: str) -> str | None:
         return None
     rest = parts[2:]
     candidate: str | None = None
-    if rest[0] == "drone" and len(rest) == 3 and rest[2] in ("telemetry", "setpoint", "command"):
+    if rest[0] == "drone" and len(rest) == 3 and rest[2] in ("telemetry", "command"):
         candidate = rest[1]
     elif rest[0] == "mocap" and len(rest) == 3 and rest[2] == "pose":
         candidate = rest[1]

@@ -166,6 +166,8 @@ class MocapSpec(_Strict):
 
     system: Literal["sim", "vicon", "optitrack", "qualisys", "vrpn", "mock"] = "sim"
     hostname: str = ""
+    pose_rate_hz: Annotated[float, msgspec.Meta(gt=0, le=1000)] = 30.0
+    # per-body Pose topics (UI, tools) at most this often; the SensingFrame carries every frame
 
 
 class BusSpec(_Strict):

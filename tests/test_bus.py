@@ -86,7 +86,7 @@ def mesh(hub_port: int) -> Iterator[tuple[zenoh.Session, zenoh.Session, zenoh.Se
 def test_key_map() -> None:
     f = "fleet_1"
     assert keys.telemetry(f, "d1") == "gs/fleet_1/drone/d1/telemetry"
-    assert keys.setpoint(f, "d1") == "gs/fleet_1/drone/d1/setpoint"
+    assert keys.setpoints(f) == "gs/fleet_1/exec/setpoints"
     assert keys.command(f, "d1") == "gs/fleet_1/drone/d1/command"
     assert keys.pose(f, "ugv.1") == "gs/fleet_1/mocap/ugv.1/pose"
     assert keys.sensing(f) == "gs/fleet_1/sensing"
@@ -100,7 +100,7 @@ def test_keys_are_valid_and_wildcards_match() -> None:
     f = "f"
     pairs = [
         (keys.all_telemetry(f), keys.telemetry(f, "a-b_c.9")),
-        (keys.all_setpoints(f), keys.setpoint(f, "d1")),
+        (keys.everything(f), keys.setpoints(f)),
         (keys.all_commands(f), keys.command(f, "d1")),
         (keys.all_poses(f), keys.pose(f, "b")),
         (keys.all_alive(f), keys.alive(f, "ui")),
@@ -113,7 +113,7 @@ def test_keys_are_valid_and_wildcards_match() -> None:
     for wild, concrete in pairs:
         assert zenoh.KeyExpr(wild).includes(zenoh.KeyExpr(concrete)), (wild, concrete)
     assert not zenoh.KeyExpr(keys.all_alive_processes(f)).includes(keys.alive_drone(f, "d1"))
-    assert not zenoh.KeyExpr(keys.all_telemetry(f)).intersects(keys.setpoint(f, "d1"))
+    assert not zenoh.KeyExpr(keys.all_telemetry(f)).intersects(keys.setpoints(f))
     assert not zenoh.KeyExpr(keys.everything("f")).intersects(keys.exec_state("g"))
 
 

@@ -24,7 +24,7 @@ from groundstation.router import open_router, private_credentials_file
 FLEET = "gs"
 WAIT = 10.0
 PUT_KEYS = {
-    "setpoint": keys.setpoint(FLEET, "tello1"),
+    "setpoints": keys.setpoints(FLEET),
     "exec_state": keys.exec_state(FLEET),
     "telemetry": keys.telemetry(FLEET, "tello1"),
     "pose": keys.pose(FLEET, "ugv1"),
@@ -38,7 +38,7 @@ PUT_KEYS = {
     "camera_ranges": keys.camera_ranges(FLEET, "tello1"),
 }
 MAY_PUT = {
-    "executive": {"setpoint", "exec_state"},
+    "executive": {"setpoints", "exec_state"},
     "driver": {"telemetry", "camera_ranges"},
     "mocap": {"pose", "sensing"},
     "sim": {"sim_mocap", "sim_truth"},

@@ -77,7 +77,7 @@ def test_viewer_command_and_setpoint_are_dropped_operator_ones_pass(router):
         )
         assert matched.wait(WAIT)
         listener.undeclare()
-        viewer.put(keys.setpoint(FLEET, "tello1"), b"denied")
+        viewer.put(keys.setpoints(FLEET), b"denied")
         viewer.put(keys.exec_state(FLEET), b"denied")
         viewer.put(keys.operator_command(FLEET), b"denied")
         # A round trip through the router on the viewer's link: the router has handled the puts

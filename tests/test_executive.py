@@ -251,10 +251,8 @@ def test_a_rerun_of_the_tick_records_repeats_the_setpoints_exactly():
     assert again.named["warning"] == 1
     assert again.report == core.report()  # the run report too, warnings included
     assert any("recorder-b stopped" in w for w in again.report["warnings"])
-    recorded = {}
-    for o in outputs:  # as the recording holds them: per drone, by publisher seq
-        for d, v in o.setpoints.items():
-            recorded.setdefault(d, {})[len(recorded.get(d, {}))] = v
+    # As the recording holds them: one exec/setpoints message per tick that sent any, by seq.
+    recorded = dict(enumerate(o.setpoints for o in outputs if o.setpoints))
     states = dict(enumerate(o.state for o in outputs))
     cmp = compare(recorded, states, again.outputs)
     assert cmp.setpoints_compared > 200 and cmp.setpoints_only_in_one == 0

@@ -150,7 +150,7 @@ def test_garbage_on_every_topic_at_1khz_keeps_the_loop_rate(tmp_path):
             # gs/gs/sensing: the executive's and the driver's mocap input
             "drivers.mocap": ["gs/gs/sensing", "gs/gs/mocap/ugv1/pose"],
             "drivers.tello": ["gs/gs/drone/tello2/telemetry"],
-            "groundstation.executive": ["gs/gs/drone/tello3/setpoint", "gs/gs/exec/state"],
+            "groundstation.executive": ["gs/gs/exec/setpoints", "gs/gs/exec/state"],
             "sim_backend.backend": ["gs/gs/sim/mocap"],
         }
         sessions = [

@@ -37,15 +37,17 @@ def samples() -> list[m.Message]:
             link_state="stale",
             counters=m.LinkCounters(state_ok=100, state_bad=2, timeouts=1),
         ),
-        m.VelocitySetpoint(
-            drone="d1",
-            vx=0.5,
-            vy=-0.25,
-            vz=0.0,
-            yaw_rate_dps=10.0,
+        m.FleetSetpoints(
+            setpoints=[
+                m.VelocitySetpoint(
+                    drone="d1", vx=0.5, vy=-0.25, vz=0.0, yaw_rate_dps=10.0, ax=0.1, ay=-0.2
+                ),
+                m.VelocitySetpoint(drone="d2", vx=0.0, vy=0.25, vz=0.1),
+            ],
             source_stamp=STAMP - 0.05,
-            ax=0.1,
-            ay=-0.2,
+            sample_received_s=STAMP - 0.04,
+            frame_published_s=STAMP - 0.03,
+            frame_received_s=STAMP - 0.02,
         ),
         m.DroneCommand(drone="tello-2", action="takeoff", request_id="req.0001"),
         m.CommandAck(
@@ -247,8 +249,8 @@ def test_tags_are_unique() -> None:
 
 def test_decode_accepts_bytearray_memoryview() -> None:
     data = m.encode(_stamp(samples()[1]))
-    assert m.decode(bytearray(data), m.VelocitySetpoint) is not None
-    assert m.decode(memoryview(data), m.VelocitySetpoint) is not None
+    assert m.decode(bytearray(data), m.FleetSetpoints) is not None
+    assert m.decode(memoryview(data), m.FleetSetpoints) is not None
 
 
 def test_stamped_sets_header_and_keeps_body() -> None:
@@ -271,7 +273,7 @@ def test_encode_refuses_unstamped() -> None:
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), float("-inf")])
 def test_encode_refuses_nonfinite(bad: float) -> None:
-    sp = m.VelocitySetpoint(drone="d1", vx=bad, vy=0.0, vz=0.0, source_stamp=1.0)
+    sp = m.FleetSetpoints.for_one("d1", vx=bad, vy=0.0, vz=0.0, source_stamp=1.0)
     with pytest.raises(m.InvalidMessage) as exc:
         m.encode(_stamp(sp))
     assert exc.value.reason == m.REJECT_NONFINITE
@@ -390,6 +392,12 @@ def test_size_bounds() -> None:
     frame = _frame_dict()
     frame["drones"][0]["ranges"][0]["samples"] = []
     assert _reason(_dumps(frame), m.SensingFrame) == m.REJECT_SCHEMA
+
+    setpoints = _valid_dict(samples()[1])  # a fleet's setpoints name each drone once
+    setpoints["setpoints"][1]["drone"] = setpoints["setpoints"][0]["drone"]
+    assert _reason(_dumps(setpoints), m.FleetSetpoints) == m.REJECT_SCHEMA
+    setpoints["setpoints"] = [setpoints["setpoints"][0]] * (m.MAX_ASSIGNED_DRONES + 1)
+    assert _reason(_dumps(setpoints), m.FleetSetpoints) == m.REJECT_TOO_LARGE
 
     state = _valid_dict(samples()[5])
     state["warnings"] = ["w"] * (m.MAX_WARNINGS + 1)
@@ -611,7 +619,8 @@ def test_encode_refuses_nonfinite_in_a_frame_and_in_optional_fields(bad: float) 
         m.encode(_stamp(frame))
     assert exc.value.reason == m.REJECT_NONFINITE and "position.y" in str(exc.value)
     # An optional float would come back as None (msgspec writes NaN as null): still refused.
-    sp = m.VelocitySetpoint(drone="d1", vx=0.0, vy=0.0, vz=0.0, source_stamp=1.0, ax=bad)
+    one = m.VelocitySetpoint(drone="d1", vx=0.0, vy=0.0, vz=0.0, ax=bad)
+    sp = m.FleetSetpoints(setpoints=[one], source_stamp=1.0)
     with pytest.raises(m.InvalidMessage) as exc:
         m.encode(_stamp(sp))
     assert exc.value.reason == m.REJECT_NONFINITE and "ax" in str(exc.value)

@@ -68,12 +68,19 @@ def test_message_schema_refuses_what_the_decoder_refuses() -> None:
 
 
 def test_frame_transforms_follow_the_well_known_schema() -> None:
-    pose = m.Pose(body="ugv1", position=m.Vec3(x=1.0, y=2.0, z=0.0))
-    out = frame_transforms(pose, 1_700_000_000_123_456_789)
+    ugv = m.SensedPose(body="ugv1", position=m.Vec3(x=1.0, y=2.0, z=0.0))
+    q = m.Quaternion(w=0.0, x=0.0, y=0.0, z=1.0)
+    drone = m.SensedPose(body="d1", position=m.Vec3(x=0.0, y=0.0, z=1.0), orientation=q)
+    out = frame_transforms([ugv, drone], 1_700_000_000_123_456_789)
     jsonschema.Draft202012Validator(FRAME_TRANSFORMS_SCHEMA).validate(out)
-    tf = out["transforms"][0]
-    assert tf["timestamp"] == {"sec": 1_700_000_000, "nsec": 123_456_789}
-    assert (tf["child_frame_id"], tf["rotation"]["w"]) == ("ugv1", 1.0)
+    first, second = out["transforms"]
+    assert first["timestamp"] == {"sec": 1_700_000_000, "nsec": 123_456_789}
+    assert (first["child_frame_id"], first["rotation"]["w"]) == ("ugv1", 1.0)
+    assert (second["child_frame_id"], second["rotation"]["z"], second["translation"]["z"]) == (
+        "d1",
+        1.0,
+        1.0,
+    )
 
 
 def test_compressed_image_follows_the_well_known_schema() -> None:

@@ -248,7 +248,7 @@ def test_every_recorded_message_validates_against_its_channel_schema(run) -> Non
         sid: jsonschema.Draft202012Validator(json.loads(s.data))
         for sid, s in summary.schemas.items()
     }
-    poses = 0
+    frames = 0
     for ch, msg in rows:
         assert ch.message_encoding == "json"
         assert summary.schemas[ch.schema_id].encoding == "jsonschema"
@@ -256,10 +256,10 @@ def test_every_recorded_message_validates_against_its_channel_schema(run) -> Non
         if ch.topic != TF_TOPIC:
             assert msg.publish_time == int(json.loads(msg.data)["stamp"] * 1e9)
             assert 0 <= msg.log_time - msg.publish_time < 2e9  # received after it was sent
-        poses += ch.topic.endswith("/pose")
+        frames += ch.topic.endswith("/sensing")
     tf = [ch for ch in summary.channels.values() if ch.topic == TF_TOPIC]
     assert summary.schemas[tf[0].schema_id].name == "foxglove.FrameTransforms"
-    assert summary.statistics.channel_message_counts[tf[0].id] == poses
+    assert summary.statistics.channel_message_counts[tf[0].id] == frames  # one per mocap frame
 
 
 def test_metadata_attachment_and_audit_of_commands(run) -> None:

@@ -40,8 +40,8 @@ def _flight(path: Path, n: int = 10, flush_every: int = 0) -> list[int]:
             log.add(keys.telemetry(F, "d1"), telemetry_payload(i), t + 2)
             pose = m.Pose(body="d1", position=m.Vec3(x=0.1 * i, y=0.0, z=1.0))
             log.add(keys.pose(F, "d1"), _stamped(pose, i), t + 1)
-            sp = m.VelocitySetpoint(drone="d1", vx=0.1, vy=0.0, vz=0.0, source_stamp=STAMP)
-            log.add(keys.setpoint(F, "d1"), _stamped(sp, i), t + 3)
+            sp = m.FleetSetpoints.for_one("d1", vx=0.1, vy=0.0, vz=0.0, source_stamp=STAMP)
+            log.add(keys.setpoints(F), _stamped(sp, i), t + 3)
             cmd = m.DroneCommand(drone="d1", action="land", request_id=f"r{i}")
             audit = m.CommandAudit(key=keys.command(F, "d1"), event="request", request=cmd)
             log.add(keys.audit(keys.command(F, "d1")), _stamped(audit, i), t + 4)
@@ -64,7 +64,7 @@ def test_only_the_displayed_state_is_replayed_in_recording_order(tmp_path) -> No
     assert r.duration_s == pytest.approx(0.9 + 1e-9)
     sent = [json.loads(p)["type"] for p in r.payloads]
     assert sent == ["pose", "telemetry"] * 10  # pose at t+1 ns, telemetry at t+2 ns
-    assert r.skipped[keys.setpoint(F, "d1")] == 10
+    assert r.skipped[keys.setpoints(F)] == 10
     assert r.skipped[keys.audit(keys.command(F, "d1"))] == 10
     assert r.skipped[keys.telemetry(F, "d1")] == 10  # the invalid ones (untyped channel)
 

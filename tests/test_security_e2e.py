@@ -34,11 +34,11 @@ MOVED_M = 0.3  # the executive-identity attack climbs > 1 m in its 3 s; the orbi
 
 def attack(session, fleet: str, drone: str) -> None:
     pub = bus.Publisher(
-        session, keys.setpoint(fleet, drone), m.VelocitySetpoint, src="executive", express=True
+        session, keys.setpoints(fleet), m.FleetSetpoints, src="executive", express=True
     )
     t_end = time.monotonic() + ATTACK_S
     while time.monotonic() < t_end:
-        pub.put(m.VelocitySetpoint(drone=drone, vx=50, vy=50, vz=20, source_stamp=time.time()))
+        pub.put(m.FleetSetpoints.for_one(drone, vx=50, vy=50, vz=20, source_stamp=time.time()))
         time.sleep(1.0 / ATTACK_HZ)
     pub.close()
 
@@ -159,7 +159,7 @@ def test_a_replayed_setpoint_is_dropped(demo):
             got.append(sample.payload.to_bytes())
             ready.set()
 
-    sub = demo.session.declare_subscriber(keys.setpoint(demo.fleet, "tello2"), grab)
+    sub = demo.session.declare_subscriber(keys.setpoints(demo.fleet), grab)
     assert ready.wait(5.0)
     sub.undeclare()
     with demo.lock:
@@ -168,9 +168,9 @@ def test_a_replayed_setpoint_is_dropped(demo):
     with bus.open_session(
         demo.client_config(demo.stolen_identity("groundstation.executive"))
     ) as ex:
-        ex.put(keys.setpoint(demo.fleet, "tello2"), got[0])  # seq already used
+        ex.put(keys.setpoints(demo.fleet), got[0])  # seq already used
         time.sleep(0.5)
-        ex.put(keys.setpoint(demo.fleet, "tello2"), got[0])  # and now stale as well
+        ex.put(keys.setpoints(demo.fleet), got[0])  # and now stale as well
         assert demo.wait_for(
             lambda r: r.telemetry["tello2"].setpoints.dropped > before.dropped + 1, 3.0
         ), demo.telemetry["tello2"].setpoints

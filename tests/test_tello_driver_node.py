@@ -100,13 +100,13 @@ def test_takeoff_follow_setpoints_and_latency(rig):
     ack = command(session, d, "takeoff")
     assert ack.ok and ack.rtt_ms > 0
     assert fleet[0].model.phase == Phase.FLYING
-    pub = bus.Publisher(session, keys.setpoint(FLEET, d), m.VelocitySetpoint, src="test")
+    pub = bus.Publisher(session, keys.setpoints(FLEET), m.FleetSetpoints, src="test")
     telemetry = []
     sub = bus.subscribe(session, keys.telemetry(FLEET, d), m.DroneTelemetry, telemetry.append)
     x0 = fleet[0].model.position[0]
     deadline = time.monotonic() + 2.0
     while time.monotonic() < deadline:  # a 20 Hz executive sending +x at 0.5 m/s
-        pub.put(m.VelocitySetpoint(drone=d, vx=0.5, vy=0.0, vz=0.0, source_stamp=time.time()))
+        pub.put(m.FleetSetpoints.for_one(d, vx=0.5, vy=0.0, vz=0.0, source_stamp=time.time()))
         time.sleep(0.05)
     assert fleet[0].model.position[0] - x0 > 0.4
     assert wait_until(lambda: any(t.latency_ms_p99 is not None for t in telemetry), 1.0)
@@ -120,9 +120,9 @@ def test_watchdog_hovers_then_lands_when_setpoints_stop(rig):
     fleet, session, _node, drones = rig
     d = drones[1]
     assert command(session, d, "connect").ok and command(session, d, "takeoff").ok
-    pub = bus.Publisher(session, keys.setpoint(FLEET, d), m.VelocitySetpoint, src="test")
+    pub = bus.Publisher(session, keys.setpoints(FLEET), m.FleetSetpoints, src="test")
     for _ in range(10):
-        pub.put(m.VelocitySetpoint(drone=d, vx=0.0, vy=0.6, vz=0.0, source_stamp=time.time()))
+        pub.put(m.FleetSetpoints.for_one(d, vx=0.0, vy=0.6, vz=0.0, source_stamp=time.time()))
         time.sleep(0.05)
     stopped = time.monotonic()
     model = fleet[1].model
@@ -211,10 +211,10 @@ def test_a_closed_command_socket_stops_the_heartbeat_and_the_guardian_lands(tmp_
         try:
             d = next(iter(addresses))
             assert command(session, d, "connect").ok and command(session, d, "takeoff").ok
-            pub = bus.Publisher(session, keys.setpoint(FLEET, d), m.VelocitySetpoint, src="test")
+            pub = bus.Publisher(session, keys.setpoints(FLEET), m.FleetSetpoints, src="test")
             for _ in range(20):
                 pub.put(
-                    m.VelocitySetpoint(drone=d, vx=0.6, vy=0.0, vz=0.0, source_stamp=time.time())
+                    m.FleetSetpoints.for_one(d, vx=0.6, vy=0.0, vz=0.0, source_stamp=time.time())
                 )
                 time.sleep(0.05)
             model = fleet[0].model
@@ -251,12 +251,12 @@ def test_attack_setpoints_are_clamped_to_the_mission_limits(rig):
     fleet, session, _node, drones = rig
     d = drones[0]
     assert command(session, d, "connect").ok and command(session, d, "takeoff").ok
-    pub = bus.Publisher(session, keys.setpoint(FLEET, d), m.VelocitySetpoint, src="mallory")
+    pub = bus.Publisher(session, keys.setpoints(FLEET), m.FleetSetpoints, src="mallory")
     model = fleet[0].model
     top = 0.0
     deadline = time.monotonic() + 2.0
     while time.monotonic() < deadline:  # 100 Hz of 50/50/20 m/s
-        pub.put(m.VelocitySetpoint(drone=d, vx=50, vy=50, vz=20, source_stamp=time.time()))
+        pub.put(m.FleetSetpoints.for_one(d, vx=50, vy=50, vz=20, source_stamp=time.time()))
         vx, vy, _ = model.velocity
         top = max(top, float(np.hypot(vx, vy)))
         time.sleep(0.01)
@@ -272,15 +272,15 @@ def test_a_replayed_setpoint_is_dropped_and_moves_nothing(rig):
     fleet, session, _node, drones = rig
     d = drones[1]
     assert command(session, d, "connect").ok and command(session, d, "takeoff").ok
-    key = keys.setpoint(FLEET, d)
+    key = keys.setpoints(FLEET)
     captured = []
     for seq in range(10):
-        sp = m.VelocitySetpoint(drone=d, vx=0.0, vy=0.0, vz=0.0, source_stamp=time.time())
+        sp = m.FleetSetpoints.for_one(d, vx=0.0, vy=0.0, vz=0.0, source_stamp=time.time())
         data = m.encode(m.stamped(sp, src="executive", seq=seq))
         session.put(key, data)
         captured.append(data)
         time.sleep(0.05)
-    move = m.VelocitySetpoint(drone=d, vx=0.8, vy=0.0, vz=0.0, source_stamp=time.time())
+    move = m.FleetSetpoints.for_one(d, vx=0.8, vy=0.0, vz=0.0, source_stamp=time.time())
     captured.append(m.encode(m.stamped(move, src="executive", seq=10, stamp=time.time() - 0.4)))
     session.put(key, captured[8])  # 0.1 s old, seq already seen: out of sequence
     assert wait_until(lambda: newest_telemetry(session, d).setpoints.dropped_sequence == 1, 2.0)
@@ -345,14 +345,14 @@ def test_a_fresh_driver_hovers_a_drone_it_finds_flying_then_follows_the_executiv
             hovered, hovered_wall = time.monotonic() - started, time.time()
             assert hovered < 1.0  # its start waits at most ADOPT_WAIT_S for the state
             assert fleet[1].model.phase == Phase.GROUNDED and not node.link.is_flying("tello2")
-            sp = bus.Publisher(session, keys.setpoint(FLEET, d), m.VelocitySetpoint, src="ex")
+            sp = bus.Publisher(session, keys.setpoints(FLEET), m.FleetSetpoints, src="ex")
             x0 = float(fleet[0].model.position[0])
             t_end = time.monotonic() + 2.5
             while time.monotonic() < t_end:  # an executive (or none) at 20 Hz
                 if phase is not None:
                     exec_state.put(m.ExecutiveState(phase=phase))
                     sp.put(
-                        m.VelocitySetpoint(drone=d, vx=0.5, vy=0, vz=0, source_stamp=time.time())
+                        m.FleetSetpoints.for_one(d, vx=0.5, vy=0, vz=0, source_stamp=time.time())
                     )
                 time.sleep(0.05)
             if phase is None:  # held in a hover, then landed: nobody to re-sync with

@@ -5,9 +5,10 @@ MocapFrames on the bus; otherwise a motioncapture system at ``mocap.hostname``; 
 overrides it, e.g. ``--source sim`` for the dry run of a hardware mission, ``--source mock`` for
 libmotioncapture's mock system holding the mission's start poses), runs them through
 :class:`~drivers.mocap.adapter.RangeAdapter` and publishes, per frame, first the
-SensingFrame on ``keys.sensing(fleet)`` (the executive's and the Tello driver's input), then a
-Pose per body on ``keys.pose(fleet, body)`` (for the UI and tools). No per-drone range messages: the
-frame holds them, and 20 more messages a frame cost the adapter about 0.75 ms of CPU.
+SensingFrame on ``keys.sensing(fleet)`` (the executive's and the Tello driver's input), then, at
+most at ``mocap.pose_rate_hz`` (30 Hz), a Pose per body on ``keys.pose(fleet, body)`` (for the UI
+and tools). No per-drone range messages: the frame holds them, and 20 more messages a frame cost
+the adapter about 0.75 ms of CPU.
 
 Rate: ``--rate-hz`` (default ``mission.mocap_rate_hz``) caps the publish rate without adding
 delay: a frame is published as it arrives unless its sample comes within 0.9 period of the
@@ -117,10 +118,12 @@ class AdapterProcess:
         self.source = source
         self.adapter = adapter
         self.period = 1.0 / rate_hz
+        self.pose_period = 1.0 / sc.mocap.pose_rate_hz
         self.published_frames = 0
         self.capped_frames = 0
         """Frames not published: within 0.9 period of the previous one (the rate cap)."""
         self._last_stamp = -math.inf  # mocap stamp of the last published frame
+        self._last_pose_stamp = -math.inf  # ... and of the last one whose poses were published
         self._lock = threading.Lock()
         self._frame_pub = bus.Publisher(
             session, keys.sensing(fleet), m.SensingFrame, src=PROCESS_NAME, express=True
@@ -172,14 +175,21 @@ class AdapterProcess:
             self.publish(self.adapter.process(frame, time.time()))
 
     def publish(self, out: AdapterOutput) -> None:
-        """The frame first (the executive's input), then the per-body poses."""
-        if out.frame is not None:
-            self._frame_pub.put(out.frame)
+        """The frame first (the executive's input), then, at most at `mocap.pose_rate_hz`, the
+        per-body poses (for the UI and tools: the frame already carries every pose, and 30
+        bodies at 100 Hz would be 3,000 messages/s for every subscriber and the router)."""
+        if out.frame is None:
+            return
+        self._frame_pub.put(out.frame)
+        self.published_frames += 1
+        stamp = out.frame.source_stamp
+        if stamp - self._last_pose_stamp < 0.9 * self.pose_period:
+            return
+        self._last_pose_stamp = stamp
         for pose in out.poses:
             pub = self._pose_pubs.get(pose.body)
             if pub is not None:
                 pub.put(pose)
-        self.published_frames += 1
 
     def log_status(self) -> None:
         s = self.source

@@ -74,6 +74,7 @@ RECENT_TAKEOVER_S = 15.0  # a guardian takeover older than this at start is over
 class _DroneRuntime:
     drone: str
     setpoint: m.VelocitySetpoint | None = None
+    setpoint_from: m.FleetSetpoints | None = None  # the message it came in (stamps, hops)
     setpoint_at: float | None = None  # monotonic receipt time
     fresh_stamp: float | None = None  # source_stamp not yet turned into a latency sample
     received_at: float = 0.0  # wall time the newest setpoint arrived (per-hop latency)
@@ -169,7 +170,7 @@ class TelloDriverNode:
                 )
             )
         self._subs.append(
-            bus.subscribe(s, keys.all_setpoints(self.fleet), m.VelocitySetpoint, self._on_setpoint)
+            bus.subscribe(s, keys.setpoints(self.fleet), m.FleetSetpoints, self._on_setpoints)
         )
         self._subs.append(
             bus.subscribe(s, keys.sensing(self.fleet), m.SensingFrame, self._on_frame)
@@ -206,19 +207,22 @@ class TelloDriverNode:
             self.heartbeat.close()
 
     # ---- inputs --------------------------------------------------------------------------
-    def _on_setpoint(self, sp: m.VelocitySetpoint) -> None:
-        rt = self.drones.get(sp.drone)
-        if rt is None:
+    def _on_setpoints(self, msg: m.FleetSetpoints) -> None:
+        """One tick's setpoints: each of our drones listed takes its own (through the gate)."""
+        ours = [(rt, sp) for sp in msg.setpoints if (rt := self.drones.get(sp.drone)) is not None]
+        if not ours:
             return
+        wall, mono = time.time(), time.monotonic()
         with self.lock:
-            verdict = self.gate.admit(time.time(), sp.src, sp.drone, sp.seq, sp.stamp)
-            if verdict:
-                rt.counts[f"dropped_{verdict.removeprefix('out_of_')}"] += 1
-                return
-            rt.setpoint = sp
-            rt.setpoint_at = time.monotonic()
-            rt.received_at = time.time()
-            rt.fresh_stamp = sp.source_stamp
+            for rt, sp in ours:
+                verdict = self.gate.admit(wall, msg.src, sp.drone, msg.seq, msg.stamp)
+                if verdict:
+                    rt.counts[f"dropped_{verdict.removeprefix('out_of_')}"] += 1
+                    continue
+                rt.setpoint, rt.setpoint_from = sp, msg
+                rt.setpoint_at = mono
+                rt.received_at = wall
+                rt.fresh_stamp = msg.source_stamp
         self._fresh.set()
 
     def _on_frame(self, frame: m.SensingFrame) -> None:
@@ -343,6 +347,7 @@ class TelloDriverNode:
                     continue
                 held_since = rt.held_since
                 sp, sp_at, stamp = rt.setpoint, rt.setpoint_at, rt.fresh_stamp
+                sp_from = rt.setpoint_from
                 received_at = rt.received_at
                 rt.fresh_stamp = None
             if held_since is not None:
@@ -389,7 +394,7 @@ class TelloDriverNode:
                             rt.latency_ms.append(sample)
                             if len(rt.new_latency_ms) < m.MAX_RANGE_SAMPLES:
                                 rt.new_latency_ms.append(sample)
-                                hops = _hops(sp, received_at, left)
+                                hops = _hops(sp_from, received_at, left)
                                 if hops is not None:
                                     rt.new_hops.append(hops)
                 with self.lock:
@@ -702,8 +707,10 @@ class TelloDriverNode:
             self.heartbeat.bye(left)
 
 
-def _hops(sp: m.VelocitySetpoint, received_at: float, left: float) -> m.LatencyHops | None:
-    """The latency of one rc split at the stamps its setpoint carries (None: it has none)."""
+def _hops(sp: m.FleetSetpoints | None, received_at: float, left: float) -> m.LatencyHops | None:
+    """The latency of one rc split at the stamps its setpoints carry (None: they have none)."""
+    if sp is None:
+        return None
     stamps = (sp.sample_received_s, sp.frame_published_s, sp.frame_received_s)
     if any(t is None for t in stamps):
         return None

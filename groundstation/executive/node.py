@@ -61,15 +61,11 @@ class Executive:
             )
             for d in self.core.drone_ids
         }
-        # Express: each setpoint leaves in its own write from this thread. Batching them on
-        # Zenoh's TX thread was measured slower live (20 Tellos, 30 Hz: executive -> driver hop
-        # p50 1.5 ms against 0.6 ms): that thread has to be scheduled on a busy machine.
-        self._setpoints = {
-            d: bus.Publisher(
-                session, keys.setpoint(fleet, d), m.VelocitySetpoint, src=PROCESS, express=True
-            )
-            for d in self.core.drone_ids
-        }
+        # One message per tick for the whole fleet, sent from this thread without batching
+        # (express): one put and one decode instead of one per drone (issue 10).
+        self._setpoints = bus.Publisher(
+            session, keys.setpoints(fleet), m.FleetSetpoints, src=PROCESS, express=True
+        )
         self._state = bus.Publisher(session, keys.exec_state(fleet), m.ExecutiveState, src=PROCESS)
         self._tick = bus.Publisher(session, keys.exec_tick(fleet), m.ExecutiveTick, src=PROCESS)
         self._subs = [
@@ -141,21 +137,23 @@ class Executive:
         self._tick.put(out.consumed)
 
     def _send_setpoints(self, out: TickOutput) -> None:
+        if not out.setpoints:
+            return
         arrived, published, received = out.frame_hops or (None, None, None)
-        for d, (vx, vy, vz) in out.setpoints.items():
-            self._setpoints[d].put(
-                m.VelocitySetpoint(
-                    drone=d,
-                    vx=vx,
-                    vy=vy,
-                    vz=vz,
-                    yaw_rate_dps=out.yaw_rates.get(d, 0.0),
-                    source_stamp=out.setpoint_stamp,
-                    sample_received_s=arrived,
-                    frame_published_s=published,
-                    frame_received_s=received,
-                )
+        self._setpoints.put(
+            m.FleetSetpoints(
+                setpoints=[
+                    m.VelocitySetpoint(
+                        drone=d, vx=vx, vy=vy, vz=vz, yaw_rate_dps=out.yaw_rates.get(d, 0.0)
+                    )
+                    for d, (vx, vy, vz) in out.setpoints.items()
+                ],
+                source_stamp=out.setpoint_stamp,
+                sample_received_s=arrived,
+                frame_published_s=published,
+                frame_received_s=received,
             )
+        )
 
     def _dispatch(self, commands: list[DroneCommandOut]) -> None:
         for c in commands:

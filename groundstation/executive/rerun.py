@@ -121,29 +121,30 @@ class Comparison:
 
 
 def compare(
-    recorded_setpoints: Mapping[str, Mapping[int, tuple[float, float, float]]],
+    recorded_setpoints: Mapping[int, Mapping[str, tuple[float, float, float]]],
     recorded_states: Mapping[int, m.ExecutiveState],
     rerun_outputs: list[TickOutput],
 ) -> Comparison:
     """A re-run's outputs against what was recorded, matched by the executive's publishers'
-    sequence numbers: drone d's n-th setpoint is seq n of its setpoint key, tick k's state is
-    seq k of ``exec/state`` (both start at 0). Clock-free, and a message the recording lacks
-    is simply not compared."""
+    sequence numbers: the n-th tick that sent setpoints is seq n of ``exec/setpoints``, tick k's
+    state is seq k of ``exec/state`` (both start at 0). Clock-free, and a message the recording
+    lacks is simply not compared."""
     diff, compared, alone, changes, est = 0.0, 0, 0, 0, 0.0
-    sent: dict[str, int] = {}
+    sent = 0  # ticks that sent setpoints so far
     t_sp, rec_sp, new_sp = [], [], []
     for k, out in enumerate(rerun_outputs):
         rec_row = {}
-        for d, v in out.setpoints.items():
-            n = sent.get(d, 0)
-            sent[d] = n + 1
-            rec = recorded_setpoints.get(d, {}).get(n)
-            if rec is None:
-                alone += 1
-                continue
-            rec_row[d] = rec
-            diff = max(diff, float(np.max(np.abs(np.array(rec) - np.array(v)))))
-            compared += 1
+        if out.setpoints:
+            recorded = recorded_setpoints.get(sent, {})
+            sent += 1
+            for d, v in out.setpoints.items():
+                rec = recorded.get(d)
+                if rec is None:
+                    alone += 1
+                    continue
+                rec_row[d] = rec
+                diff = max(diff, float(np.max(np.abs(np.array(rec) - np.array(v)))))
+                compared += 1
         t_sp.append(out.consumed.now_s)
         rec_sp.append(rec_row)
         new_sp.append(out.setpoints)

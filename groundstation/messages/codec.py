@@ -25,7 +25,7 @@ from groundstation.messages.drone import (
     CommandAck,
     DroneCommand,
     DroneTelemetry,
-    VelocitySetpoint,
+    FleetSetpoints,
     VideoFrame,
 )
 from groundstation.messages.executive import (
@@ -56,7 +56,7 @@ ANY_MESSAGE_TYPES: Final = (
     MocapFrame,
     SimTruth,
     DroneTelemetry,
-    VelocitySetpoint,
+    FleetSetpoints,
     DroneCommand,
     CommandAck,
     Pose,
@@ -79,7 +79,7 @@ AnyMessage = (
     | MocapFrame
     | SimTruth
     | DroneTelemetry
-    | VelocitySetpoint
+    | FleetSetpoints
     | DroneCommand
     | CommandAck
     | Pose

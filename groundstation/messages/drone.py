@@ -7,6 +7,7 @@ from typing import Annotated
 import msgspec
 
 from groundstation.messages.base import (
+    MAX_ASSIGNED_DRONES,
     MAX_JPEG_BYTES,
     MAX_MARKERS,
     MAX_RANGE_SAMPLES,
@@ -76,8 +77,8 @@ class DroneTelemetry(Message, frozen=True, kw_only=True, tag="telemetry"):
     """The driver's envelope clamps and refusals and its dropped setpoints."""
 
 
-class VelocitySetpoint(Message, frozen=True, kw_only=True, tag="setpoint"):
-    """Velocity command for one drone, world frame, from the executive to the driver."""
+class VelocitySetpoint(msgspec.Struct, frozen=True, kw_only=True):
+    """Velocity command for one drone, world frame: an entry of :class:`FleetSetpoints`."""
 
     drone: Id
     vx: float
@@ -88,18 +89,41 @@ class VelocitySetpoint(Message, frozen=True, kw_only=True, tag="setpoint"):
     """Up velocity, m/s."""
     yaw_rate_dps: float = 0.0
     """Yaw rate, deg/s, CCW positive."""
-    source_stamp: NonNeg
-    """``stamp`` of the mocap sample this setpoint was computed from, s (latency measurement)."""
-    sample_received_s: NonNeg | None = None
-    """When the range adapter got that mocap sample, s since the Unix epoch (per-hop latency)."""
-    frame_published_s: NonNeg | None = None
-    """``stamp`` of the SensingFrame it was computed from (the adapter published it), s."""
-    frame_received_s: NonNeg | None = None
-    """When the executive received that frame, s since the Unix epoch (per-hop latency)."""
     ax: float | None = None
     """East acceleration of the AS control law (its u), m/s², informational."""
     ay: float | None = None
     """North acceleration of the AS control law, m/s², informational."""
+
+
+class FleetSetpoints(Message, frozen=True, kw_only=True, tag="fleet_setpoints"):
+    """One control tick's velocity commands, executive → driver: one message per tick for the
+    whole fleet (one put, one decode). A drone not listed gets nothing new from this tick; each
+    drone is listed at most once."""
+
+    setpoints: Annotated[list[VelocitySetpoint], msgspec.Meta(max_length=MAX_ASSIGNED_DRONES)]
+    source_stamp: NonNeg
+    """``stamp`` of the mocap sample these setpoints were computed from, s (latency)."""
+    sample_received_s: NonNeg | None = None
+    """When the range adapter got that mocap sample, s since the Unix epoch (per-hop latency)."""
+    frame_published_s: NonNeg | None = None
+    """``stamp`` of the SensingFrame they were computed from (the adapter published it), s."""
+    frame_received_s: NonNeg | None = None
+    """When the executive received that frame, s since the Unix epoch (per-hop latency)."""
+
+    @classmethod
+    def for_one(
+        cls,
+        drone: str,
+        *,
+        vx: float,
+        vy: float,
+        vz: float,
+        source_stamp: float,
+        yaw_rate_dps: float = 0.0,
+    ) -> FleetSetpoints:
+        """Setpoints for one drone only (identification, tests)."""
+        sp = VelocitySetpoint(drone=drone, vx=vx, vy=vy, vz=vz, yaw_rate_dps=yaw_rate_dps)
+        return cls(setpoints=[sp], source_stamp=source_stamp)
 
 
 class DroneCommand(Message, frozen=True, kw_only=True, tag="drone_command"):

@@ -23,6 +23,7 @@ from groundstation.messages.base import (
     SCHEMA_VERSION,
     Message,
 )
+from groundstation.messages.drone import FleetSetpoints
 from groundstation.messages.executive import ExecutiveState
 from groundstation.messages.sensing import SensingFrame
 
@@ -61,7 +62,7 @@ def validate(msg: Message) -> tuple[str, str] | None:
 
     Header: version, stamp > 0 and finite, seq ≥ 0, src an id. Body: every float finite; an
     assignment holds at most MAX_ASSIGNED_DRONES drones; a SensingFrame lists each body and
-    drone once and only obstacles it carries.
+    drone once and only obstacles it carries; fleet setpoints list each drone once.
     """
     return _check(msg, finite=True)
 
@@ -85,6 +86,10 @@ def _check(msg: Message, *, finite: bool) -> tuple[str, str] | None:
         problem = _check_frame(msg)
         if problem is not None:
             return problem
+    if isinstance(msg, FleetSetpoints):
+        drones = [sp.drone for sp in msg.setpoints]
+        if len(set(drones)) != len(drones):
+            return REJECT_SCHEMA, "a drone appears twice in setpoints"
     if isinstance(msg, ExecutiveState):
         n = sum(len(d) for d in msg.assignment.values())
         if n > MAX_ASSIGNED_DRONES:

@@ -3,9 +3,10 @@
 One channel per key expression (topic = the key), message encoding ``json`` (the payload bytes
 exactly as they were on the bus), schema encoding ``jsonschema`` with a schema generated from the
 message struct (:func:`message_schema`), ``log_time`` = receive time and ``publish_time`` = the
-sender's ``stamp``, both ns since the Unix epoch. Every :class:`~groundstation.messages.Pose` is
-also written as a ``foxglove.FrameTransforms`` on :data:`TF_TOPIC` so Foxglove's 3-D panel shows
-the swarm without set-up, and every :class:`~groundstation.messages.VideoFrame` as a
+sender's ``stamp``, both ns since the Unix epoch. Every
+:class:`~groundstation.messages.SensingFrame` (each mocap frame, all bodies) is also written as
+one ``foxglove.FrameTransforms`` on :data:`TF_TOPIC` so Foxglove's 3-D panel shows the swarm at
+the full mocap rate without set-up, and every :class:`~groundstation.messages.VideoFrame` as a
 ``foxglove.CompressedImage`` (its JPEG) on ``foxglove/camera/<drone>`` so its image panel shows
 each drone's video (the bus channel keeps the frame for replay). The header's profile is
 :data:`PROFILE`: that is how ``log info`` tells a ground-station recording from a foreign MCAP
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import IO, Any, Final
 
@@ -176,26 +178,27 @@ def compressed_image(frame: m.VideoFrame) -> bytes:
     )
 
 
-def frame_transforms(pose: m.Pose, time_ns: int) -> dict[str, Any]:
-    """A ``foxglove.FrameTransforms`` placing `pose`'s body in the world frame at `time_ns`."""
-    q = pose.orientation
-    rotation = (
-        {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
-        if q is None
-        else {"x": q.x, "y": q.y, "z": q.z, "w": q.w}
-    )
-    p = pose.position
-    return {
-        "transforms": [
+def frame_transforms(poses: Iterable[m.Pose | m.SensedPose], time_ns: int) -> dict[str, Any]:
+    """A ``foxglove.FrameTransforms`` placing each pose's body in the world frame at `time_ns`."""
+    stamp = {"sec": time_ns // 1_000_000_000, "nsec": time_ns % 1_000_000_000}
+    out = []
+    for pose in poses:
+        q, p = pose.orientation, pose.position
+        rotation = (
+            {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+            if q is None
+            else {"x": q.x, "y": q.y, "z": q.z, "w": q.w}
+        )
+        out.append(
             {
-                "timestamp": {"sec": time_ns // 1_000_000_000, "nsec": time_ns % 1_000_000_000},
+                "timestamp": stamp,
                 "parent_frame_id": WORLD_FRAME,
                 "child_frame_id": pose.body,
                 "translation": {"x": p.x, "y": p.y, "z": p.z},
                 "rotation": rotation,
             }
-        ]
-    }
+        )
+    return {"transforms": out}
 
 
 @dataclass
@@ -289,8 +292,8 @@ class McapLog:
         if last is not None and head.seq > last + 1:
             self.counts.seq_gaps += head.seq - last - 1
         self._last_seq[(key, head.src)] = head.seq
-        if isinstance(msg, m.Pose):
-            self._add_transform(msg, recv_ns, stamp_ns)
+        if isinstance(msg, m.SensingFrame) and msg.poses:
+            self._add_transform(msg.poses, recv_ns, stamp_ns)
         elif isinstance(msg, m.VideoFrame):
             cid = self._channel_id(CAMERA_TOPIC_PREFIX + msg.drone, "foxglove.CompressedImage")
             self._writer.add_message(
@@ -299,8 +302,8 @@ class McapLog:
             self.counts.images += 1
         return True
 
-    def _add_transform(self, pose: m.Pose, recv_ns: int, stamp_ns: int) -> None:
-        data = json.dumps(frame_transforms(pose, stamp_ns)).encode()
+    def _add_transform(self, poses: list[m.SensedPose], recv_ns: int, stamp_ns: int) -> None:
+        data = json.dumps(frame_transforms(poses, stamp_ns)).encode()
         cid = self._channel_id(TF_TOPIC, "foxglove.FrameTransforms")
         self._writer.add_message(cid, log_time=recv_ns, data=data, publish_time=stamp_ns)
         self.counts.transforms += 1

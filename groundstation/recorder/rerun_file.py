@@ -33,7 +33,7 @@ class Recording:
     ticks: list[m.ExecutiveTick] = field(default_factory=list)
     frames: list[m.SensingFrame] = field(default_factory=list)
     telemetry: list[m.DroneTelemetry] = field(default_factory=list)
-    setpoints: list[m.VelocitySetpoint] = field(default_factory=list)  # the executive's
+    setpoints: list[m.FleetSetpoints] = field(default_factory=list)  # the executive's
     states: list[m.ExecutiveState] = field(default_factory=list)
     undecodable: int = 0
     seed: int = 0  # from the run metadata
@@ -90,7 +90,7 @@ def read_recording(path: str | Path, *, need_ticks: bool = True) -> Recording:
         m.ExecutiveState: rec.states,
     }
     for msg in pending:
-        if isinstance(msg, m.VelocitySetpoint):
+        if isinstance(msg, m.FleetSetpoints):
             if msg.src == "executive":
                 rec.setpoints.append(msg)
         elif type(msg) in by_type:
@@ -120,9 +120,9 @@ def rerun_recording(path: str | Path, overrides: list[str]) -> dict[str, Any]:
     t0 = time.perf_counter()
     result = rerun_core(rec, mission)
     wall = time.perf_counter() - t0
-    setpoints: dict[str, dict[int, tuple[float, float, float]]] = {}
-    for sp in rec.setpoints:
-        setpoints.setdefault(sp.drone, {})[sp.seq] = (sp.vx, sp.vy, sp.vz)
+    setpoints = {
+        msg.seq: {sp.drone: (sp.vx, sp.vy, sp.vz) for sp in msg.setpoints} for msg in rec.setpoints
+    }
     states = {st.seq: st for st in rec.states if st.src == "executive"}
     cmp = compare(setpoints, states, result.outputs)
     flown = rec.ticks[-1].now_s - first.now_s
