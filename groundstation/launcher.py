@@ -35,7 +35,7 @@ import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -58,11 +58,30 @@ STOP_TIMEOUT_S = 5.0
 GUARDIAN_EXIT_TIMEOUT_S = 15.0  # its bounded landing (give_up_s 10 s) and some margin
 MAX_RESTARTS = {"guardian": 5, "tello_driver": 3}  # per run; then: flight without / end the run
 PR_SET_PDEATHSIG = 1
+# Niceness of the processes off the control path: on a 2-core laptop the recorder (about a third
+# of a core at 20 drones) and the UI wait for the adapter -> executive -> driver chain, not the
+# other way round. Their work is buffered, so a few ms later costs nothing.
+BACKGROUND_NICE = {"recorder": 10, "ui": 5}
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
     with contextlib.suppress(Exception):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def _child_setup(die_with_parent: bool, nice: int) -> Callable[[], None] | None:
+    """What runs in a child between fork and exec: the parent-death signal, a lower priority."""
+    if not die_with_parent and nice == 0:
+        return None
+
+    def setup() -> None:
+        if die_with_parent:
+            _die_with_parent()
+        if nice:
+            with contextlib.suppress(OSError):
+                os.nice(nice)
+
+    return setup
 
 
 def _say(text: str, err: bool = False) -> None:
@@ -108,6 +127,7 @@ class Child:
     token: str | None = None  # the process name of its liveliness token (it is up once alive)
     ready_path: Path | None = None  # off the bus: it is up once this path exists
     die_with_parent: bool = True  # False only for the guardian
+    nice: int = 0  # > 0: yields the CPU to the control path (recorder, UI) when cores are short
     pump: threading.Thread | None = None  # copies its output to log_path
     env: dict[str, str] | None = None  # its environment (its own bus identity, if any)
     restarts: int = 0
@@ -125,7 +145,7 @@ class Child:
             bufsize=1,
             start_new_session=True,
             env=self.env,
-            preexec_fn=_die_with_parent if self.die_with_parent else None,
+            preexec_fn=_child_setup(self.die_with_parent, self.nice),
         )
         self.pump = threading.Thread(target=self._pump, name=f"log:{self.name}", daemon=True)
         self.pump.start()
@@ -331,7 +351,8 @@ class LiveSystem:
         argv = [sys.executable, "-m", module, *self._common(), *extra]
         env = child_env(os.environ, None if role is None else self.identities[role])
         token = None if role is None else token or name
-        return Child(name, argv, self.opts.log_dir / f"{name}.log", env=env, token=token)
+        log = self.opts.log_dir / f"{name}.log"
+        return Child(name, argv, log, env=env, token=token, nice=BACKGROUND_NICE.get(name, 0))
 
     def plan(self) -> list[Child]:
         o = self.opts
