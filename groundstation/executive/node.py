@@ -45,7 +45,12 @@ class Executive:
         self._token = claim_alive(session, fleet, PROCESS)
         self.core = ExecutiveCore(mission, auto=auto, seed=seed, started_at=time.monotonic())
         self.lock = threading.Lock()
-        self.new_data = threading.Event()  # a mocap frame arrived since the last tick
+        # A tick is due: the next frame runs it on the thread that delivers the frame (no
+        # hand-off to the loop's thread: that wake-up cost ~0.5 ms under load).
+        self._due_lock = threading.Lock()
+        self._due = False
+        self.ticked = threading.Event()  # the due tick ran (on a frame's thread or the loop's)
+        self.last_tick_at = 0.0  # monotonic time of the newest tick
         n = len(self.core.drone_ids)
         self.pool = ThreadPoolExecutor(max_workers=max(4, 2 * n), thread_name_prefix="cmd")
         self._logged_phase = self.core.phase
@@ -109,7 +114,8 @@ class Executive:
     def _on_frame(self, frame: m.SensingFrame) -> None:
         with self.lock:
             self.core.on_frame(frame, time.monotonic())
-        self.new_data.set()  # a frame is complete by construction
+        if self.claim_due():  # a frame is complete by construction: tick on it now
+            self.run_tick()
 
     def _on_tm(self, tm: m.DroneTelemetry) -> None:
         with self.lock:
@@ -126,6 +132,27 @@ class Executive:
         return m.OperatorAck(request_id=cmd.request_id, ok=ok, message=text[:128])
 
     # ---- outputs ---------------------------------------------------------------------------
+    def arm(self) -> None:
+        """A tick is due: the next frame (or `claim_due` by the loop) runs it."""
+        self.ticked.clear()
+        with self._due_lock:
+            self._due = True
+
+    def claim_due(self) -> bool:
+        """True (once) if a tick is due: the caller runs it."""
+        with self._due_lock:
+            due, self._due = self._due, False
+        return due
+
+    def run_tick(self) -> None:
+        now = time.monotonic()
+        try:
+            self.tick(now)
+        except Exception:  # flight software never dies on data
+            log.exception("executive tick failed")
+        self.last_tick_at = now
+        self.ticked.set()
+
     def tick(self, now: float) -> None:
         with self.lock:  # no input lands between the decisions and their record
             out = self.core.decide(now, time.time())
@@ -191,10 +218,10 @@ class Executive:
 def run(executive: Executive, stop: threading.Event, done: threading.Event | None = None) -> None:
     """Tick at `rate_hz` on the newest data, as soon as fresh data arrive.
 
-    A tick is due one period after the previous one; it runs when the next mocap frame arrives
-    after that (so setpoints leave right after a sample, computed on data a few ms old, never a
-    frame old), or half a period late without new data (so phases and failsafes never stall).
-    Due times advance by whole periods: the rate stays exact.
+    A tick is due one period after the previous one; the next mocap frame to arrive runs it, on
+    its own thread (so setpoints leave right after a sample, computed on data a few ms old,
+    never a frame old), or this loop runs it half a period late without new data (so phases and
+    failsafes never stall). Due times advance by whole periods: the rate stays exact.
     """
     period = 1.0 / executive.mission.mission.rate_hz
     due = time.monotonic()
@@ -203,17 +230,14 @@ def run(executive: Executive, stop: threading.Event, done: threading.Event | Non
         if now < due:
             stop.wait(due - now)
             continue
-        executive.new_data.clear()  # a frame completed before `due` is already old
-        executive.new_data.wait(max(0.0, due + 0.5 * period - time.monotonic()))
-        executive.new_data.clear()
-        now = time.monotonic()
-        try:
-            executive.tick(now)
-        except Exception:  # flight software never dies on data
-            log.exception("executive tick failed")
+        executive.arm()
+        if not executive.ticked.wait(max(0.0, due + 0.5 * period - time.monotonic())):
+            if executive.claim_due():  # no frame came: tick without one
+                executive.run_tick()
+            executive.ticked.wait(1.0)  # a frame's thread claimed it just now: let it finish
         if done is not None and executive.phase == "done":
             done.set()
-        due = max(due + period, now + 0.5 * period)
+        due = max(due + period, executive.last_tick_at + 0.5 * period)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
