@@ -373,3 +373,31 @@ def test_no_targets_at_all_brakes_every_drone():
     )
     assert np.all(f.attractive == 0)
     np.testing.assert_allclose(f.u[:, :2], -(2 / PARAMS.horizon_s) * vel[:, :2])
+
+
+def test_an_orbit_lead_turns_only_its_own_pairs_shape():
+    # Two pairs; the first's orbit is delta ahead (the observability aid): its drones are driven
+    # as the paper's law drives them at tau + delta, the second pair's as at tau.
+    pos = np.array([[0.3, 0.1, 2.0], [-0.4, 0.2, 2.0], [5.2, 0.1, 2.0], [4.6, -0.3, 2.0]])
+    vel = np.array([[0.1, 0.0, 0.0], [0.0, -0.1, 0.0], [0.2, 0.1, 0.0], [0.0, 0.0, 0.0]])
+    args = (
+        np.array([0, 0, 1, 1]),
+        np.array([1.0, -1.0, 1.0, -1.0]),
+        np.array([[0.0, 0.0], [5.0, 0.0]]),
+        np.array([[0.1, 0.0], [0.0, 0.2]]),
+        np.array([True, True]),
+        np.zeros((0, 2)),
+        np.zeros(0),
+        PARAMS,
+    )
+    tau, delta, w = 3.0, 7.0, PARAMS.omega_rad_s
+    for feedforward in (False, True):
+        kw = {"orbit_feedforward": feedforward}
+        led = acceleration_law(
+            tau, pos, vel, *args, orbit_lead_rad=np.array([w * delta] * 2 + [0.0] * 2), **kw
+        )
+        ahead = acceleration_law(tau + delta, pos, vel, *args, **kw)
+        now = acceleration_law(tau, pos, vel, *args, **kw)
+        np.testing.assert_allclose(led.u[:2], ahead.u[:2], atol=1e-12)
+        np.testing.assert_allclose(led.u[2:], now.u[2:], atol=1e-12)
+        assert np.abs(led.u[:2] - now.u[:2]).max() > 0.1

@@ -32,11 +32,24 @@ class EncirclementParams:
     delta_r_m: float = 0.1  # Delta r in r-bar_j
     eps_cap: float = 2.0  # epsilon, cap on the pseudo-forces under the angle conditions (m/s^2)
     cap_forces: bool = True  # False: the paper's uncapped comparison (Fig. compare_error)
+    # Not in the paper (observability aid): a pair whose target's position std exceeds
+    # excite_above_m speeds its orbit up in proportion, down to one turn in fastest_orbit_s.
+    excite_above_m: float = 0.5
+    fastest_orbit_s: float = 8.0
     comm_radius_m: float = 12.0  # r1: neighbours felt by the interaction force
     altitude_m: float = 2.0  # fixed flight height
 
     def __post_init__(self) -> None:
-        for name in ("horizon_s", "rho_m", "nu_bar", "orbit_sample_s", "r_safe_m", "comm_radius_m"):
+        for name in (
+            "horizon_s",
+            "rho_m",
+            "nu_bar",
+            "orbit_sample_s",
+            "r_safe_m",
+            "comm_radius_m",
+            "excite_above_m",
+            "fastest_orbit_s",
+        ):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ConfigError(name, f"must be a positive number, got {value}")
@@ -52,10 +65,10 @@ class EncirclementParams:
         return self.nu_bar * np.pi / self.orbit_sample_s
 
 
-def preset_shape(tau_s: float, params: EncirclementParams) -> np.ndarray:
-    """P of eq. 4 at time tau (s), continuous: rho [sin(w tau), cos(w tau)]."""
-    phase = params.omega_rad_s * tau_s
-    return params.rho_m * np.array([np.sin(phase), np.cos(phase)])
+def preset_shape(tau_s: float | np.ndarray, params: EncirclementParams) -> np.ndarray:
+    """P of eq. 4 at time tau (s), continuous: rho [sin(w tau), cos(w tau)]; (..., 2)."""
+    phase = params.omega_rad_s * np.asarray(tau_s, dtype=float)
+    return params.rho_m * np.stack([np.sin(phase), np.cos(phase)], axis=-1)
 
 
 @dataclass
@@ -91,6 +104,8 @@ def acceleration_law(
     sensing_radius_m: float = np.inf,
     shape_radius_m: np.ndarray | None = None,
     orbit_feedforward: bool = False,
+    orbit_lead_rad: np.ndarray | None = None,
+    orbit_rate_rad_s: np.ndarray | None = None,
 ) -> Forces:
     """u_i of eq. 17 for every drone.
 
@@ -119,14 +134,16 @@ def acceleration_law(
     has_target = valid & (target_known[tj] if m else False)
     s_hat = target_pos[tj] if m else np.zeros((n, 2))
     nu_hat = target_vel[tj] if m else np.zeros((n, 2))
-    shape = preset_shape(tau_s, p)
+    lead = np.zeros(n) if orbit_lead_rad is None else orbit_lead_rad
+    shape = preset_shape(tau_s + lead / p.omega_rad_s, p)  # (N, 2): P of each drone's pair
 
     # Attractive force: Gamma_at,i = -(2/t^2) F^T (p_ij - P - t nu) and with +P for drone g.
     p_hat = xy - s_hat
-    offset = role[:, None] * shape[None, :]
+    offset = role[:, None] * shape
     if orbit_feedforward:
-        rate = p.omega_rad_s * np.array([shape[1], -shape[0]])  # dP/dtau
-        offset = offset + t * role[:, None] * rate[None, :]
+        w = np.full(n, p.omega_rad_s) if orbit_rate_rad_s is None else orbit_rate_rad_s
+        rate = w[:, None] * np.stack([shape[:, 1], -shape[:, 0]], axis=1)  # dP/dtau
+        offset = offset + t * role[:, None] * rate
     if shape_radius_m is not None:
         offset = offset * (np.asarray(shape_radius_m, dtype=float) / p.rho_m)[:, None]
     attractive = np.where(has_target[:, None], -(2.0 / t**2) * (p_hat - offset - t * nu_hat), 0.0)
