@@ -109,6 +109,7 @@ class EstimatorSpec(_Strict):
     init_along_std_m: Positive = 0.3
     lost_after_s: Positive = 3.0
     reinit_std_m: Positive = 3.0
+    max_speed_mps: NonNegative | None = None  # top speed estimates keep to; default target_model's
 
 
 class ControllerSpec(_Strict):
@@ -263,6 +264,9 @@ class Scenario(_Strict, kw_only=True):
             lost_after_s=e.lost_after_s,
             q_period_s=self.dt_s,
             reinit_std_m=e.reinit_std_m,
+            max_speed_mps=self.target_model.speed_limit_mps
+            if e.max_speed_mps is None
+            else e.max_speed_mps,
         )
 
     def encirclement_params(self) -> EncirclementParams:

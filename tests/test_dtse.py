@@ -217,9 +217,75 @@ def test_lost_track_search_area_grows_and_any_two_drones_find_it():
     assert abs(est.eta[0, 1] - 9.5) <= np.sqrt(est.zeta[0, 1, 1]) + 1e-9
 
 
+def test_one_drone_that_sees_a_lost_target_moves_its_search_there():
+    # One range cannot place a target, but it is within that range of the drone: the search
+    # area moves there (the track stays lost until two drones see it), then the pair finds it.
+    est = TargetEstimator(1, DtseParams(0.05, lost_after_s=1.0))
+    drones = np.array([[0.0, 0.0], [2.0, 0.0], [8.0, 8.0]])
+    target = np.array([[1.0, 1.0]])
+    pairs = np.array([[0, 1]])
+
+    def frame(visible):
+        r = np.linalg.norm(drones[:, None] - target[None], axis=2)[:, :, None]
+        return RangeFrame(np.where(visible[:, None, None], r, np.nan), drones, np.zeros(3))
+
+    est.step(0.1, frame(np.array([True, True, False])), pairs)
+    for _ in range(15):
+        est.step(0.1, frame(np.zeros(3, dtype=bool)), pairs)
+    assert est.lost[0] and est.sighted_s[0] == np.inf
+    target[:] = [9.0, 12.0]  # 4.1 m from drone 2, out of the pair's sight
+    est.step(0.1, frame(np.array([False, False, True])), pairs)
+    centre, radius = est.search_area()
+    assert est.lost[0] and est.sighted_s[0] == 0.0
+    assert np.linalg.norm(centre[0] - target[0]) <= radius[0] + 1e-9 <= 4.2
+    drones[:2] = centre[0] + [[-0.5, 0.0], [0.5, 0.0]]  # the pair flies there and sees it
+    est.step(0.1, frame(np.array([True, True, False])), pairs)
+    assert est.tracked[0] and est.sighted_s[0] == np.inf
+    assert np.linalg.norm(est.eta[0, :2] - target[0]) < 4.2
+
+
+def test_a_wide_track_is_reinitialised_once_then_its_pair_resolves_the_mirror():
+    # The target is 4 m across the baseline of a pair that orbits its estimate at the paper's
+    # rate; the track is wider than reinit_std_m. Two ranges leave +-h open, so the re-initialised
+    # mean is the foot on the baseline: the pair's own centre. Re-initialised at every step it
+    # stayed there (3.8-4.0 m off for 6 steps); held off for lost_after_s, the pair's updates
+    # move it across within one step (1.6-1.9 m off).
+    est = TargetEstimator(1, DtseParams(0.05))
+    target = np.array([[0.0, 4.0]])
+    est.initialised[0] = True
+    est.zeta[0] = np.diag([25.0, 25.0, 0.25, 0.25])  # std 5 m > reinit_std_m
+    errors = []
+    for k in range(6):
+        a = np.pi / 24 * k
+        drones = est.eta[0, :2] + 0.5 * np.array([[np.cos(a), np.sin(a)], [-np.cos(a), -np.sin(a)]])
+        r = np.linalg.norm(drones[:, None] - target[None], axis=2)[:, :, None]
+        est.step(0.8, RangeFrame(r, drones, np.zeros(2)), np.array([[0, 1]]))
+        errors.append(np.linalg.norm(est.eta[0, :2] - target[0]))
+    assert errors[0] == pytest.approx(4.0)  # re-initialised on the baseline
+    assert max(errors[1:]) < 2.5
+
+
+def test_estimates_keep_to_the_targets_top_speed():
+    # A pair sees a target jump 2 m between frames (a turn the model does not expect); the
+    # velocity estimate stays within the targets' known top speed.
+    est = TargetEstimator(1, DtseParams(0.05, max_speed_mps=0.5))
+    free = TargetEstimator(1, DtseParams(0.05))
+    drones = np.array([[0.0, 0.0], [2.0, 0.0]])  # the jump is along their baseline
+    for s in ([1.0, 1.0], [1.0, 1.0], [3.0, 1.0], [3.0, 1.0]):
+        r = np.linalg.norm(drones[:, None] - np.array([s])[None], axis=2)[:, :, None]
+        for e in (est, free):
+            e.step(0.8, RangeFrame(r, drones, np.full(2, 0.005)), np.array([[0, 1]]))
+    assert np.linalg.norm(free.eta[0, 2:]) > 0.5  # the filter's own guess
+    assert np.linalg.norm(est.eta[0, 2:]) <= 0.5 + 1e-12
+
+
 @pytest.mark.parametrize(
     "kwargs, field",
-    [({"accel_variance": 0}, "accel_variance"), ({"accel_variance": 1, "mode": "ekf"}, "mode")],
+    [
+        ({"accel_variance": 0}, "accel_variance"),
+        ({"accel_variance": 1, "mode": "ekf"}, "mode"),
+        ({"accel_variance": 1, "max_speed_mps": -1}, "max_speed_mps"),
+    ],
 )
 def test_bad_parameters_name_the_field(kwargs, field):
     with pytest.raises(ConfigError) as err:

@@ -55,6 +55,7 @@ class DtseParams:
     lost_after_s: float = 3.0  # no measurement for this long: the track is lost
     q_period_s: float | None = None  # period Q is defined at; None: every step's own dt
     reinit_std_m: float = 3.0  # position std beyond which a seen target is re-initialised
+    max_speed_mps: float = 0.0  # targets' top speed: estimates are kept within it (0: none)
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.accel_variance) and self.accel_variance > 0):
@@ -67,6 +68,8 @@ class DtseParams:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ConfigError(name, f"must be > 0, got {value}")
+        if not (np.isfinite(self.max_speed_mps) and self.max_speed_mps >= 0):
+            raise ConfigError("max_speed_mps", f"must be >= 0, got {self.max_speed_mps}")
 
 
 @functools.lru_cache(maxsize=64)
@@ -236,7 +239,15 @@ class TargetEstimator:
     `lost_after_s` without a measurement it is *lost*: `search_area` says where it can be (the
     controller sends its pair searching there), `hold_xy` keeps its last measured position, and
     it is initialised afresh when its pair, or any two other drones, see it again (also when its
-    position std has grown past `reinit_std_m`).
+    position std has grown past `reinit_std_m`, but not again within `lost_after_s` of the last
+    initialisation: the pair's updates need that long to resolve the +-h mirror). A lost target
+    that one drone alone sees is within that range of it: the search area moves there
+    (`sighted_s` counts from then), its pair closes in and re-initialises it.
+
+    Not in the paper: with `max_speed_mps` (the targets' known top speed) the velocity estimate
+    is projected onto |nu| <= max_speed_mps after every step. A target turning at a wall is far
+    outside eq. 3's Q; unprojected, the update's velocity (up to 1.6 m/s for 0.5 m/s targets in
+    paper-sec5) carried the estimate and the pair chasing it out of range.
     """
 
     def __init__(self, n_targets: int, params: DtseParams) -> None:
@@ -247,6 +258,8 @@ class TargetEstimator:
         self.updated = np.zeros(n_targets, dtype=bool)  # got a measurement in the last step
         self.since_update_s = np.full(n_targets, np.inf)
         self.hold_xy = np.zeros((n_targets, 2))  # last measured position estimate (m)
+        self.sighted_s = np.full(n_targets, np.inf)  # since one drone last saw a lost target
+        self.init_age_s = np.full(n_targets, np.inf)  # since the track was last initialised
         self.resets = 0  # tracks dropped because they went non-finite
         # Normalised innovation squared of the last update and its degrees of freedom (rows);
         # NaN / 0 where the target got no update. Consistent filter: NIS ~ chi2(dof).
@@ -295,7 +308,10 @@ class TargetEstimator:
         pair_sees = has_pair & seen[ii, j_all] & seen[gg, j_all]
 
         pos_std = np.sqrt(np.maximum(self.zeta[:, 0, 0], self.zeta[:, 1, 1]))
-        fresh = pair_sees & (~self.initialised | self.lost | (pos_std > p.reinit_std_m))
+        # A wide track is re-initialised from its pair, but not again before the pair's updates
+        # have had lost_after_s to resolve what two ranges leave open (the +-h mirror).
+        wide = (pos_std > p.reinit_std_m) & (self.init_age_s > p.lost_after_s)
+        fresh = pair_sees & (~self.initialised | self.lost | wide)
         # A target that is new or lost, out of its pair's sight but seen by two other drones,
         # is initialised from the two of them with the longest baseline (they found it).
         found = ~pair_sees & (~self.initialised | self.lost) & (seen.sum(axis=0) >= 2)
@@ -332,6 +348,9 @@ class TargetEstimator:
                 self.updated[j] = True
         else:
             self._update_fused(seen, ms, frame, ii, pair_sees, fresh)
+        if p.max_speed_mps > 0:  # the estimate projected onto the speeds targets can have
+            speed = np.linalg.norm(self.eta[:, 2:], axis=1)
+            self.eta[:, 2:] *= (p.max_speed_mps / np.maximum(speed, p.max_speed_mps))[:, None]
         # A track that went non-finite (it cannot recover) is dropped and counted.
         broken = ~(
             np.all(np.isfinite(self.eta), axis=1) & np.all(np.isfinite(self.zeta), axis=(1, 2))
@@ -342,6 +361,18 @@ class TargetEstimator:
             self.zeta[broken] = np.eye(4)
             self.initialised[broken] = False
             self.updated[broken] = False
+        # A lost target seen by one drone only: two ranges are needed to place it, but it is
+        # within that range of that drone; the search area moves there (its pair converges).
+        glimpsed = self.lost & ~self.updated & seen.any(axis=0)
+        for j in np.flatnonzero(glimpsed):
+            k = np.flatnonzero(seen[:, j])
+            k = k[np.argmin(ms[k, j])]
+            d2 = max(ms[k, j] - frame.q[k], 0.0)
+            self.eta[j] = [*frame.drone_xy[k], 0.0, 0.0]
+            self.zeta[j] = np.diag([d2, d2, p.init_velocity_std_mps**2, p.init_velocity_std_mps**2])
+        self.sighted_s = np.where(glimpsed, 0.0, self.sighted_s + dt)
+        self.init_age_s += dt
+        self.sighted_s[self.updated] = np.inf
         was_lost = self.lost
         self.since_update_s = np.where(self.updated, 0.0, self.since_update_s + dt)
         # Once lost, the old velocity no longer says where the target went: its mean is zeroed
@@ -374,6 +405,7 @@ class TargetEstimator:
             self.zeta[j][2:, 2:] = p.init_velocity_std_mps**2 * np.eye(2)
             self.initialised[j] = True
             self.updated[j] = True
+            self.init_age_s[j] = 0.0
 
     def _update_fused(
         self,
