@@ -33,7 +33,9 @@ from groundstation.algorithms.safety import (
 if TYPE_CHECKING:
     from groundstation.scenario import Scenario
 
-# How fast a pair's circle widens to search for a lost target, or narrows once found (m/s).
+# How fast a pair's circle widens to search for a lost target (m/s), at least; with the targets'
+# top speed known, twice that, so the swept ring gains on a target driving straight away. It
+# narrows four times as fast once a drone has seen the target.
 SEARCH_WIDEN_MPS = 0.25
 
 
@@ -86,6 +88,10 @@ class EncirclementPipeline:
         self.available = np.ones(n_drones, dtype=bool)
         self._last_setpoint = np.zeros((n_drones, 3))
         self.search_radius_m = np.full(n_targets, control.rho_m)  # preset circle per target
+        # Phase each target's orbit is ahead of the paper's w tau (rad), and the rate it turns at
+        # (rad/s): the observability aid of `step`.
+        self.orbit_lead_rad = np.zeros(n_targets)
+        self.orbit_rate_rad_s = np.full(n_targets, control.omega_rad_s)
         # Velocity vehicles: (lag_s, dead_time_s, gain) of their response to setpoints, as
         # `groundstation identify` measures it. Given, the controller compensates: it acts on
         # the state predicted over the dead time, leads the lag, divides by the gain and feeds
@@ -225,20 +231,36 @@ class EncirclementPipeline:
         self.estimator.step(dt_s if sample_dt_s is None else sample_dt_s, frame, self.pairs)
         est = self.estimator
         target_of = np.where(self.available & sane, self.target_of, NO_TARGET)
-        # A lost track is searched for: its pair circles where the target can be (the predicted
-        # estimate), on a circle as wide as the position std, up to the sensing radius r2.
+        # A lost track is searched for: its pair sweeps where the target can be (the predicted
+        # estimate) on a circle as wide as the position std, up to r2; once one drone has seen
+        # it (the estimator moved the area to that drone), the pair closes in on the sighting.
         lost = est.lost
         target_xy, spread = est.search_area()
         target_v = np.where(lost[:, None], 0.0, est.eta[:, 2:])
-        want_r = np.where(
-            lost, np.clip(spread, self.control.rho_m, self.sensing_radius_m), self.control.rho_m
-        )
+        sweep = lost & ~(est.sighted_s <= est.params.lost_after_s)
+        rho = self.control.rho_m
+        want_r = np.where(sweep, np.clip(spread, rho, self.sensing_radius_m), rho)
         # The circle widens and narrows at a bounded rate: a jump would kick the drones.
-        step_r = SEARCH_WIDEN_MPS * dt_s
-        self.search_radius_m += np.clip(want_r - self.search_radius_m, -step_r, step_r)
-        search_r = self.search_radius_m
-        tj = np.maximum(target_of, 0)
-        shape_r = np.where(target_of >= 0, search_r[tj] if len(search_r) else 0.0, 0.0)
+        step_r = max(SEARCH_WIDEN_MPS, 2.0 * est.params.max_speed_mps) * dt_s
+        self.search_radius_m += np.clip(want_r - self.search_radius_m, -4 * step_r, step_r)
+        # Observability aid (not in the paper): a pair sees only along its baseline, so the
+        # position std across it grows until the orbit turns the baseline round; an uncertain
+        # target's pair turns faster (its std / excite_above_m times w, up to fastest_orbit_s).
+        w = self.control.omega_rad_s
+        top = max(1.0, 2.0 * np.pi / self.control.fastest_orbit_s / w)
+        excess = spread / self.control.excite_above_m
+        self.orbit_rate_rad_s = w * np.where(est.initialised, np.clip(excess, 1.0, top), 1.0)
+        self.orbit_lead_rad += (self.orbit_rate_rad_s - w) * dt_s
+        # Per drone, its pair's: circle radius, orbit lead and rate (a drone without a target
+        # brakes; these do not matter for it).
+        has = target_of >= 0
+        tj = np.where(has, target_of, 0)
+        if self.n_targets:
+            shape_r = np.where(has, self.search_radius_m[tj], rho)
+            lead = np.where(has, self.orbit_lead_rad[tj], 0.0)
+            rate = np.where(has, self.orbit_rate_rad_s[tj], w)
+        else:
+            shape_r, lead, rate = np.full(self.n_drones, rho), np.zeros(self.n_drones), None
         compensate = self.path_model == "velocity" and self.vehicle_response is not None
         lag, dead, gain = self.vehicle_response if compensate else (0.0, 0.0, 1.0)
         if compensate:  # where drones and targets will be when this setpoint takes effect
@@ -259,8 +281,10 @@ class EncirclementPipeline:
             obstacle_radius,
             self.control,
             sensing_radius_m=self.sensing_radius_m,
-            shape_radius_m=np.maximum(shape_r, self.control.rho_m),
+            shape_radius_m=np.maximum(shape_r, rho),
             orbit_feedforward=compensate,
+            orbit_lead_rad=lead,
+            orbit_rate_rad_s=rate,
         )
         t = self.control.horizon_s
         d_drone = 2 * self.control.r_safe_m + self.margin_m

@@ -124,6 +124,11 @@ class ControllerSpec(_Strict):
     eps_cap: NonNegative = 2.0
     cap_forces: bool = True  # false: no epsilon cap (the paper's uncapped comparison)
     altitude_m: float = 2.0
+    # Not in the paper (observability aid): while its target's position std exceeds
+    # excite_above_m a pair's orbit turns faster in proportion, at most once per fastest_orbit_s
+    # (set it at or above the paper's orbit period to fly the paper's fixed rate).
+    excite_above_m: Positive = 0.5
+    fastest_orbit_s: Positive = 8.0
 
 
 class VehicleSpec(_Strict):
@@ -282,6 +287,8 @@ class Scenario(_Strict, kw_only=True):
             delta_r_m=c.delta_r_m,
             eps_cap=c.eps_cap,
             cap_forces=c.cap_forces,
+            excite_above_m=c.excite_above_m,
+            fastest_orbit_s=c.fastest_orbit_s,
             comm_radius_m=self.sensing.r1_m,
             altitude_m=c.altitude_m,
         )
