@@ -4,7 +4,8 @@ For each scenario and estimator it runs seeds 0..N-1 and prints, over the seeds,
 the worst of: steady-state AS error p95 and mean, estimation error mean, the share of steady
 estimates within r2 of the truth, the longest time a track was lost, and the final estimation
 error; for paper-sec5-obstacles also collisions at the sample instants and along the paths,
-the smallest separation along the paths, and what did the avoiding.
+the smallest separation along the paths, and what did the avoiding. paper-sec5 is run again at
+the paper's fixed orbit rate (the observability aid off), where tracks are lost and searched for.
 
 Run: ./run.sh bench scenario_table [--seeds 20]
 """
@@ -29,6 +30,7 @@ CASES = [
     ("paper-experiment", "dtse", []),
     ("paper-sec5", "dtse", []),
     ("paper-sec5", "fused", []),
+    ("paper-sec5", "dtse", ["controller.fastest_orbit_s=40"]),  # the paper's fixed orbit rate
     ("paper-sec5-obstacles", "dtse", []),
 ]
 
@@ -71,6 +73,8 @@ def main() -> None:
                 )
             )
         a = np.array(rows, dtype=float)
+        if sets:
+            print(f"{name} with {' '.join(sets)}:")
         print(
             f"{name:22} {mode:6} {np.median(a[:, 0]):>8.3f}/{a[:, 0].max():<8.3f} "
             f"{a[:, 1].max():>14.3f} {np.median(a[:, 2]):>12.3f} {min(within):>15.3f} "

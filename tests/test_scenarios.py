@@ -150,22 +150,40 @@ def test_report_says_what_did_the_avoiding():
     assert r["along_path"]["collisions"] == r["collisions"] == 0
 
 
-def test_lost_targets_are_searched_for_and_found_again():
-    # paper-sec5 with the pair-only DTSE: tracks are lost (the cross-baseline error outgrows
-    # r2); their pairs search where the target can be. Measured over seeds 0-9: 0.97 of the
-    # steady-state estimates within r2 of the truth (0.74 when the pairs circled the last
-    # estimate, 0.93 before the braking filter), worst final error 3.5 m (21 m, then 12.6 m).
-    # Not yet the issue's 0.95 per target on every seed (seed 13's worst target: 0.43).
+def steady_within_r2(r, r2: float) -> np.ndarray:
+    """(M,) share of the second half's steps whose estimate is within r2 of the truth."""
+    err = r.estimation_error_m[r.estimation_error_m.shape[0] // 2 :]
+    return np.mean(np.nan_to_num(err, nan=np.inf) < r2, axis=0)
+
+
+def test_every_target_stays_within_r2_on_every_seed():
+    # paper-sec5, the pair-only DTSE, seeds 0-19: every target within r2 on >= 95 % of the
+    # steady steps, per seed. Measured: 1.00 for all 60 targets, no track lost, final error at
+    # most 1.9 m. At the paper's fixed orbit rate (the observability aid off) the worst target had
+    # 0.43 (seed 13) before the search below, 0.93 (seed 0) with it; see the next test.
     sc = load_scenario("paper-sec5")
-    within, finals = [], []
-    for seed in range(10):
+    assert sc.estimator.mode == "dtse"
+    for seed in range(20):
         r = run_scenario(sc, seed=seed)
-        err = np.nan_to_num(r.estimation_error_m[r.estimation_error_m.shape[0] // 2 :], nan=1e9)
-        within.append(np.mean(err < sc.sensing.r2_m))
-        finals.append(err[-1].max())
-        assert r.track_lost.any(axis=0).sum() <= len(sc.targets)
-    assert np.mean(within) >= 0.93
-    assert max(finals) < 8.0
+        assert steady_within_r2(r, sc.sensing.r2_m).min() >= 0.95, seed
+        assert np.nanmax(r.estimation_error_m[-1]) < 3.0, seed  # no runaway at the end
+
+
+def test_lost_targets_are_searched_for_and_found_again():
+    # The paper's fixed orbit (38.4 s; the aid off): the pair-only DTSE cannot see across its
+    # baseline, a target that turns at a wall is lost, and its pair searches; a drone that sees
+    # it moves the search there and the pair re-initialises it. Measured over seeds 0-19: tracks
+    # lost on 10 seeds, none at the end, the worst target 0.93 within r2, worst final error
+    # 3.9 m (before this search: 0.43 on seed 13, final errors up to 16.1 m).
+    sc = load_scenario("paper-sec5", ["controller.fastest_orbit_s=40"])
+    lost_on = 0
+    for seed in range(20):
+        r = run_scenario(sc, seed=seed)
+        lost_on += bool(r.track_lost.any())
+        assert not r.track_lost[-1].any(), seed  # found again by the end
+        assert steady_within_r2(r, sc.sensing.r2_m).min() >= 0.9, seed
+        assert np.nanmax(r.estimation_error_m[-1]) < 5.0, seed
+    assert lost_on >= 5  # the search was exercised
 
 
 def test_the_identified_lag_keeps_slow_vehicles_apart_along_their_paths():
