@@ -109,6 +109,7 @@ class EstimatorSpec(_Strict):
     init_along_std_m: Positive = 0.3
     lost_after_s: Positive = 3.0
     reinit_std_m: Positive = 3.0
+    max_speed_mps: NonNegative | None = None  # top speed estimates keep to; default target_model's
 
 
 class ControllerSpec(_Strict):
@@ -123,6 +124,11 @@ class ControllerSpec(_Strict):
     eps_cap: NonNegative = 2.0
     cap_forces: bool = True  # false: no epsilon cap (the paper's uncapped comparison)
     altitude_m: float = 2.0
+    # Not in the paper (observability aid): while its target's position std exceeds
+    # excite_above_m a pair's orbit turns faster in proportion, at most once per fastest_orbit_s
+    # (set it at or above the paper's orbit period to fly the paper's fixed rate).
+    excite_above_m: Positive = 0.5
+    fastest_orbit_s: Positive = 8.0
 
 
 class VehicleSpec(_Strict):
@@ -265,6 +271,9 @@ class Scenario(_Strict, kw_only=True):
             lost_after_s=e.lost_after_s,
             q_period_s=self.dt_s,
             reinit_std_m=e.reinit_std_m,
+            max_speed_mps=self.target_model.speed_limit_mps
+            if e.max_speed_mps is None
+            else e.max_speed_mps,
         )
 
     def encirclement_params(self) -> EncirclementParams:
@@ -280,6 +289,8 @@ class Scenario(_Strict, kw_only=True):
             delta_r_m=c.delta_r_m,
             eps_cap=c.eps_cap,
             cap_forces=c.cap_forces,
+            excite_above_m=c.excite_above_m,
+            fastest_orbit_s=c.fastest_orbit_s,
             comm_radius_m=self.sensing.r1_m,
             altitude_m=c.altitude_m,
         )
