@@ -3,8 +3,9 @@
 * Telemetry per drone at the state rate (10 Hz): state fields, link age and state, command
   round trip, setpoint age, rc rate, latency (mocap sample -> rc datagram leaving, from the
   setpoint's `source_stamp`), the active failsafe.
-* Setpoints per drone, sent as `rc` as soon as they arrive (lowest latency), and by a fixed-rate
-  loop for drones that got nothing fresh this period (hover, watchdog). The setpoint watchdog judges
+* Setpoints (one FleetSetpoints per executive tick), sent as `rc` as soon as they arrive, on the
+  thread that delivers them while the rc loop runs (lowest latency), and by a fixed-rate loop for
+  drones that got nothing fresh this period (hover, watchdog). The setpoint watchdog judges
   by data age: no fresh setpoint for 0.3 s -> hover (`rc 0 0 0 0`), 1.5 s -> land. A frozen
   executive is caught as surely as a dead one.
 * Setpoint intake (:mod:`drivers.tello.intake`): stale or out-of-sequence setpoints are dropped.
@@ -34,6 +35,7 @@ import argparse
 import collections
 import itertools
 import logging
+import math
 import sys
 import threading
 import time
@@ -148,6 +150,7 @@ class TelloDriverNode:
         self._stalls: list[tuple[float, float]] = []  # (wall start, gap s) of this loop's stalls
         self._exec_phase: tuple[float, str] | None = None  # (monotonic receipt, phase)
         self._exec_sub = None
+        self._loop_pass_at = -math.inf  # monotonic: the rc loop's newest pass
 
     # ---- bus wiring ----------------------------------------------------------------------
     def start(self) -> None:
@@ -224,6 +227,10 @@ class TelloDriverNode:
                 rt.received_at = wall
                 rt.fresh_stamp = msg.source_stamp
         self._fresh.set()
+        # Sent from this thread (no hand-off to the rc loop), but only while that loop runs: a
+        # stalled loop first re-syncs (a drone the guardian lands is never sent rc).
+        if time.monotonic() - self._loop_pass_at < 2 * self.rc_period:
+            self.serve_fresh()
 
     def _on_frame(self, frame: m.SensingFrame) -> None:
         """The range adapter's frame: the newest unoccluded mocap pose of each of our drones."""
@@ -672,7 +679,7 @@ class TelloDriverNode:
             now = time.monotonic()
             if now - last_pass >= self.guardian_times.hover_after_s:  # waits are <= one period
                 self._resync_after_stall(now - last_pass)  # before any rc goes out
-            last_pass = now
+            last_pass = self._loop_pass_at = now  # setpoint callbacks may send rc again
             if stop.is_set():
                 if stop_deadline is None:
                     stop_deadline = now + STOP_LAND_TIMEOUT_S
