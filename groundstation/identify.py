@@ -3,9 +3,12 @@
 The process takes the executive's place (it claims the executive's token, so it refuses to run
 beside a live executive): it connects and takes off one drone through the normal Tello driver
 (its envelope, watchdog and guardian stay on), flies `excitation` (steps out and back along x
-and y, inside the fence), records the setpoints it sent and the drone's mocap poses, lands it,
-and fits gain, lag and dead time (`groundstation.algorithms.identify`). It prints the mission
-section the operator pastes, and writes it to --out.
+and y, inside the fence), records the setpoints it sent, the drone's mocap poses and the
+driver's setpoint -> rc latency (its telemetry), lands it, and fits gain, lag and dead time
+(`groundstation.algorithms.identify`) to the commands as the drone got them: each setpoint's
+send time plus the mean measured latency, so the dead time is the drone's own (rc datagram ->
+response). It prints the mission section the operator pastes (whose dead_time_s, what the
+controller predicts over, is that plus the latency), and writes it to --out.
 
 Run by the launcher (`groundstation identify MISSION.toml [--drone ID] [--dryrun]`) beside the
 Tello driver, its guardian, the range adapter (and the sim backend in a dry run).
@@ -56,7 +59,13 @@ class Identification:
         self.lock = threading.Lock()
         self.poses: list[tuple[float, float, float, float]] = []  # (stamp, x, y, z)
         self.pose_at = -np.inf
-        self._sub = bus.subscribe(session, keys.pose(fleet, spec.body_name), m.Pose, self._on_pose)
+        self.latency_ms: list[float] = []  # the driver's setpoint -> rc samples, since takeoff
+        self._subs = [
+            bus.subscribe(session, keys.pose(fleet, spec.body_name), m.Pose, self._on_pose),
+            bus.subscribe(
+                session, keys.telemetry(fleet, drone), m.DroneTelemetry, self._on_telemetry
+            ),
+        ]
         self._cmd = bus.Requester(
             session,
             keys.command(fleet, drone),
@@ -70,7 +79,8 @@ class Identification:
         )
 
     def close(self) -> None:
-        self._sub.close()
+        for sub in self._subs:
+            sub.close()
 
     def _on_pose(self, pose: m.Pose) -> None:
         if pose.occluded:
@@ -79,6 +89,13 @@ class Identification:
         with self.lock:
             self.poses.append((pose.source_stamp or pose.stamp, p.x, p.y, p.z))
             self.pose_at = time.monotonic()
+
+    def _on_telemetry(self, tm: m.DroneTelemetry) -> None:
+        # Our setpoints' source_stamp is their send time: the driver's latency samples are
+        # setpoint sent -> rc datagram left.
+        if tm.drone == self.drone and tm.flying:
+            with self.lock:
+                self.latency_ms.extend(tm.latency_samples_ms)
 
     def command(self, action: str) -> None:
         msg = m.DroneCommand(drone=self.drone, action=action, request_id=uuid.uuid4().hex[:16])
@@ -124,7 +141,17 @@ class Identification:
             self.command("land")
         return sent, u
 
-    def fit(self, sent: np.ndarray, u: np.ndarray) -> VelocityFit:
+    def transport_s(self) -> float:
+        """Mean setpoint -> rc latency the driver measured during the flight, s."""
+        with self.lock:
+            samples = list(self.latency_ms)
+        if not samples:
+            raise IdentificationError(f"{self.drone}: the driver reported no rc latency")
+        return float(np.mean(samples)) / 1e3
+
+    def fit(self, sent: np.ndarray, u: np.ndarray, transport_s: float) -> VelocityFit:
+        """Fit to the commands at the times the rc datagrams left (sent + transport_s): the
+        dead time is the drone's own."""
         with self.lock:
             poses = np.array(self.poses)
         if len(poses) < 10:
@@ -134,8 +161,8 @@ class Identification:
         poses = poses[keep]
         inside = (poses[:, 0] >= sent[0] - 0.5) & (poses[:, 0] <= sent[-1] + 1.0)
         t, xy = poses[inside, 0], poses[inside, 1:3]
-        vel = np.gradient(xy, t, axis=0)
-        return fit_velocity_response([(sent, u[:, a], t, vel[:, a]) for a in (0, 1)])
+        rc = sent + transport_s
+        return fit_velocity_response([(rc, u[:, a], t, xy[:, a]) for a in (0, 1)])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -158,19 +185,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("identify ready", file=sys.stderr, flush=True)
             try:
                 sent, u = ident.fly(stop)
-                fit = ident.fit(sent, u)
+                transport = ident.transport_s()
+                fit = ident.fit(sent, u, transport)
             finally:
                 ident.close()
                 token.undeclare()
         v = mission.vehicle
         print(
             f"{drone}: gain {fit.gain:.3f}, lag {fit.lag_s:.3f} s, dead time "
-            f"{fit.dead_time_s:.3f} s (fit rmse {fit.rmse_mps:.3f} m/s over {fit.samples} "
-            f"points); the mission assumes lag {v.lag_s:g} s, dead time {v.dead_time_s:g} s, "
+            f"{fit.dead_time_s:.3f} s (rc datagram -> response), setpoint -> rc latency "
+            f"{transport * 1e3:.1f} ms (fit rmse {fit.rmse_m * 1e3:.1f} mm over {fit.samples} "
+            f"poses); the mission assumes lag {v.lag_s:g} s, dead time {v.dead_time_s:g} s, "
             f"gain {v.gain:g}",
             flush=True,
         )
-        section = fit.mission_section()
+        section = fit.mission_section(transport)
         print(section, flush=True)
         if args.out:
             Path(args.out).write_text(section)

@@ -1,55 +1,79 @@
-"""Vehicle identification: the fit on the fake Tello's own dynamics (exact, lag, dead time)."""
+"""Vehicle identification: the fit on the fake Tello's own dynamics (lag, dead time, gain)."""
 
+import tomllib
+
+import msgspec
 import numpy as np
 import pytest
 
 from groundstation.algorithms.identify import (
     IdentificationError,
+    VelocityFit,
     excitation,
     fit_velocity_response,
 )
+from groundstation.scenario import VehicleSpec
 from sim_backend.tello_model import Phase, TelloModel, TelloModelParams
 
 
-def fly_model(params: TelloModelParams, u: np.ndarray, dt: float, mocap_hz: float = 100.0):
-    """Fly the Tello model with rc from the (K, 2) setpoints; sample its position like a mocap."""
+def fly_model(
+    params: TelloModelParams,
+    u: np.ndarray,
+    dt: float,
+    rng: np.random.Generator,
+    mocap_hz: float = 50.0,
+    jitter_s: float = 0.02,
+    noise_m: float = 0.002,
+):
+    """Fly the Tello model with rc from the (K, 2) setpoints, each arriving up to jitter_s after
+    k dt; sample its position like a mocap at j / mocap_hz with noise_m of white noise."""
     model = TelloModel(params, position=(0.0, 0.0, 1.0))
     model._phase = Phase.FLYING  # already airborne (the takeoff is not what is identified)
-    t_cmd, t_meas, pos = [], [], []
-    h = 1.0 / mocap_hz
-    t = 0.0
-    sub = round(dt / h)
-    assert abs(sub * h - dt) < 1e-9, "the mocap period must divide the command period"
-    for k, (vx, vy) in enumerate(u):
-        model.note_command()  # as the fake Tello does for every command it receives
-        model.rc(round(vx * 100), round(vy * 100), 0, 0)
-        t_cmd.append(k * dt)
-        for _ in range(sub):
-            model.step(h)
-            t += h
-            t_meas.append(t)
-            pos.append(model.position[:2])
-    pos = np.array(pos)
-    t_meas = np.array(t_meas)
-    vel = np.gradient(pos, t_meas, axis=0)
-    return np.array(t_cmd), t_meas, vel, pos
+    t_cmd = np.arange(len(u)) * dt + rng.uniform(0.0, jitter_s, len(u))
+    t_meas = np.arange(1, int(len(u) * dt * mocap_hz) + 1) / mocap_hz
+    events = sorted(
+        [(t, 0, k) for k, t in enumerate(t_cmd)] + [(t, 1, j) for j, t in enumerate(t_meas)]
+    )
+    pos, now = np.zeros((len(t_meas), 2)), 0.0
+    for t, kind, i in events:
+        model.step(t - now)
+        now = t
+        if kind == 0:
+            model.note_command()  # as the fake Tello does for every command it receives
+            model.rc(round(u[i, 0] * 100), round(u[i, 1] * 100), 0, 0)
+        else:
+            pos[i] = model.position[:2]
+    return t_cmd, t_meas, pos + rng.normal(0.0, noise_m, pos.shape)
 
 
 @pytest.mark.parametrize(
-    "lag, dead, gain", [(0.25, 0.0, 1.0), (0.4, 0.08, 1.0), (0.15, 0.12, 0.8), (0.6, 0.05, 1.1)]
+    "lag, dead, gain", [(0.25, 0.0, 1.0), (0.4, 0.08, 1.0), (0.15, 0.12, 0.8), (0.6, 0.033, 1.1)]
 )
-def test_fit_recovers_the_fake_tellos_truth_within_15_percent(lag, dead, gain):
+def test_fit_recovers_the_fake_tellos_truth_without_bias(lag, dead, gain):
+    # Commands at jittered instants (no grid the fit could share), 50 Hz mocap with 2 mm
+    # noise, three noise seeds: the dead time within 2.5 ms of the truth each time (the
+    # velocity from central differences used to fit 5 ms short), lag and gain within 2 %.
     params = TelloModelParams(tau_s=lag, dead_time_s=dead, gain=gain)
     u = excitation(0.4, 1.5, 2.0, 0.05)
-    t_cmd, t_meas, vel, pos = fly_model(params, u, 0.05)
-    fit = fit_velocity_response(
-        [(t_cmd, u[:, 0], t_meas, vel[:, 0]), (t_cmd, u[:, 1], t_meas, vel[:, 1])]
-    )
-    assert fit.lag_s == pytest.approx(lag, rel=0.15)
-    assert fit.gain == pytest.approx(gain, rel=0.05)
-    # Dead time: within 15 % or two 10 ms mocap samples (the model applies rc on its steps).
-    assert abs(fit.dead_time_s - dead) <= max(0.15 * dead, 0.02)
+    for seed in range(3):
+        t_cmd, t_meas, pos = fly_model(params, u, 0.05, np.random.default_rng(seed))
+        fit = fit_velocity_response([(t_cmd, u[:, a], t_meas, pos[:, a]) for a in (0, 1)])
+        assert abs(fit.dead_time_s - dead) <= 0.0025, (seed, fit)
+        assert fit.lag_s == pytest.approx(lag, rel=0.02), (seed, fit)
+        assert fit.gain == pytest.approx(gain, rel=0.02), (seed, fit)
+        assert fit.rmse_m < 0.003  # the noise, nothing the model leaves out
     assert np.max(np.abs(pos[-1])) < 0.1  # the excitation brings the drone back
+
+
+def test_a_drift_and_a_moving_start_do_not_bias_the_fit():
+    # Real drones drift while they hover and are moving when the record starts: the fit has
+    # a start velocity and a constant drift of its own for each axis.
+    params = TelloModelParams(tau_s=0.4, dead_time_s=0.08)
+    u = excitation(0.4, 1.5, 2.0, 0.05)
+    t_cmd, t_meas, pos = fly_model(params, u, 0.05, np.random.default_rng(7))
+    moved = pos + np.array([0.03, -0.02]) * t_meas[:, None]  # 3 / 2 cm/s of drift
+    fit = fit_velocity_response([(t_cmd, u[:, a], t_meas[20:], moved[20:, a]) for a in (0, 1)])
+    assert abs(fit.dead_time_s - 0.08) <= 0.0025 and fit.lag_s == pytest.approx(0.4, rel=0.02)
 
 
 def test_an_rc_takes_effect_dead_time_after_it_arrived_whatever_the_step_size():
@@ -88,3 +112,15 @@ def test_bad_recordings_are_refused_with_a_reason():
     bad[3] = np.nan
     with pytest.raises(IdentificationError, match="non-finite"):
         fit_velocity_response([(t, np.sin(t), t, bad)])
+    with pytest.raises(IdentificationError, match="must increase"):
+        fit_velocity_response([(t[::-1], np.sin(t), t, flat)])
+
+
+def test_the_section_is_a_vehicle_the_mission_accepts_with_both_parts_of_the_dead_time():
+    fit = VelocityFit(gain=0.97, lag_s=0.41, dead_time_s=0.08, rmse_m=0.001, samples=2000)
+    section = fit.mission_section(latency_s=0.0062)
+    vehicle = msgspec.convert(tomllib.loads(section)["vehicle"], VehicleSpec)
+    assert (vehicle.lag_s, vehicle.gain, vehicle.compensate) == (0.41, 0.97, True)
+    assert vehicle.dead_time_s == pytest.approx(0.086)  # what the controller predicts over
+    assert "own dead time 0.080 s (rc datagram -> response)" in section
+    assert "setpoint -> rc latency measured 6.2 ms" in section
