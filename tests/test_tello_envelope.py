@@ -3,6 +3,7 @@
 import itertools
 import math
 
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -103,6 +104,19 @@ def test_arrival_jitter_is_rate_limited_but_not_counted():
     assert math.isclose(out[5].velocity[0], 1.0)  # and catch up (at the speed limit)
 
 
+def test_a_re_send_of_the_same_command_does_not_eat_the_next_steps_credit():
+    # The driver re-sends the held setpoint at its rc rate; one going out 1 ms before the next
+    # ramp step must not leave that step 1 ms of credit (it would be cut, and the drone late).
+    env = DroneEnvelope(LIMITS)
+    env.command(0.0, (0.0, 0.0, 0.0), CENTRE, 0.02)
+    steps = []
+    for k in range(1, 5):
+        env.command(k * RC - 0.001, (0.2 * (k - 1), 0.0, 0.0), CENTRE, 0.02)  # the re-send
+        steps.append(env.command(k * RC, (0.2 * k, 0.0, 0.0), CENTRE, 0.02))
+    assert [d.velocity[0] for d in steps] == pytest.approx([0.2, 0.4, 0.6, 0.8])
+    assert all(not d.clamped for d in steps)
+
+
 @given(
     st.lists(
         st.tuples(
@@ -120,10 +134,10 @@ def test_arrival_jitter_is_rate_limited_but_not_counted():
 )
 def test_whatever_is_asked_the_command_stays_in_the_envelope(requests):
     env = DroneEnvelope(LIMITS)
-    prev, t, credit = (0.0, 0.0, 0.0), 0.0, 0.1  # from rest at most 0.1 s is credited
+    prev, t, changed_at = (0.0, 0.0, 0.0), 0.0, None  # from rest at most 0.1 s is credited
     for vx, vy, vz, x, y, z, dt in requests:
         t += dt
-        credit = min(dt, 0.1) if credit is None else credit
+        credit = 0.1 if changed_at is None else min(t - changed_at, 0.1)
         out = env.command(t, (vx, vy, vz), (x, y, z), 0.02)
         cx, cy, cz = out.velocity
         assert math.hypot(cx, cy) <= LIMITS.max_speed_mps + 1e-9
@@ -135,7 +149,9 @@ def test_whatever_is_asked_the_command_stays_in_the_envelope(requests):
             h = LIMITS.lookahead_s + 0.02
             assert abs(x + h * cx) <= 4.2 + 1e-9 and abs(y + h * cy) <= 4.2 + 1e-9
             assert 0.3 - 1e-9 <= z + h * cz <= 2.7 + 1e-9
-        prev, credit = out.velocity, None
+        if changed_at is None or out.velocity != prev:
+            changed_at = t  # the time since the command last changed is what is credited
+        prev = out.velocity
 
 
 def test_gate_drops_stale_future_and_replayed_setpoints():

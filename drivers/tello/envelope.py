@@ -5,9 +5,11 @@ Every velocity the driver is about to send as ``rc`` passes :meth:`DroneEnvelope
 1. no fresh, unoccluded mocap pose of the drone -> refused (hover): no position, no fence check;
 2. horizontal speed capped at ``max_speed_mps`` (norm), vertical at ``max_climb_mps``;
 3. the change from the previous command limited to ACCEL_HEADROOM x ``max_accel_mps2`` times
-   the time since it (rate limiting: an acceleration bound on what the drone is told; headroom
-   because the executive's separation filter may rightly step harder than its own rate limit,
-   and arrivals jitter);
+   the time since the command last changed (rate limiting: an acceleration bound on what the
+   drone is told; headroom because the executive's separation filter may rightly step harder
+   than its own rate limit, and arrivals jitter). A re-send of the same command does not restart
+   that time: the driver's fixed-rate re-send just before a new setpoint would otherwise leave
+   it almost no credit, and cut a ramp step by step;
 4. vertical velocity clamped so the height predicted ``lookahead_s`` (+ pose age) ahead stays in
    the altitude band;
 5. refused (hover) if the position predicted that far ahead leaves the geofence minus its
@@ -88,7 +90,8 @@ class EnvelopeDecision:
 
 
 class DroneEnvelope:
-    """The envelope of one drone; remembers the last command for the rate limiter."""
+    """The envelope of one drone; remembers the last command (and when it changed) for the rate
+    limiter."""
 
     def __init__(self, limits: EnvelopeLimits) -> None:
         self.limits = limits
@@ -97,7 +100,11 @@ class DroneEnvelope:
 
     def hold(self, now: float) -> None:
         """The driver sent a hover (rc 0 0 0 0) at `now`."""
-        self._last, self._last_at = (0.0, 0.0, 0.0), now
+        self._sent((0.0, 0.0, 0.0), now)
+
+    def _sent(self, velocity: Vec, now: float) -> None:
+        if self._last_at is None or velocity != self._last:
+            self._last, self._last_at = velocity, now
 
     def command(
         self, now: float, want: Vec, position: Vec | None, pose_age_s: float | None
@@ -138,7 +145,7 @@ class DroneEnvelope:
         if lim.fence_xy is not None and _leaves(lim.fence_xy, x, y, vx, vy, horizon):
             self.hold(now)
             return EnvelopeDecision((0.0, 0.0, 0.0), tuple(clamped), refused="fence")
-        self._last, self._last_at = (vx, vy, vz), now
+        self._sent((vx, vy, vz), now)
         return EnvelopeDecision((vx, vy, vz), tuple(clamped))
 
 
