@@ -45,6 +45,8 @@ PROCESS = "executive"  # it is the fleet's one brain while it runs
 AMPLITUDE_MPS = 0.4  # step size: 0.6 m out and back at 1.5 s holds
 HOLD_S = 1.5
 POSE_FRESH_S = 0.5  # no pose this fresh: abort (hover, land); the driver hovers at 0.1 s
+MIN_GAP = 0.75  # setpoints at least this many periods apart: the driver's rate limit (twice
+# the excitation's) lets each step through
 
 
 class Identification:
@@ -60,6 +62,7 @@ class Identification:
         self.poses: list[tuple[float, float, float, float]] = []  # (stamp, x, y, z)
         self.pose_at = -np.inf
         self.latency_ms: list[float] = []  # the driver's setpoint -> rc samples, since takeoff
+        self.counters: list[m.SetpointCounters] = []  # the driver's, first and last in flight
         self._subs = [
             bus.subscribe(session, keys.pose(fleet, spec.body_name), m.Pose, self._on_pose),
             bus.subscribe(
@@ -96,6 +99,20 @@ class Identification:
         if tm.drone == self.drone and tm.flying:
             with self.lock:
                 self.latency_ms.extend(tm.latency_samples_ms)
+                if self.counters:
+                    self.counters[1] = tm.setpoints
+                else:
+                    self.counters = [tm.setpoints, tm.setpoints]
+
+    def cut_by_driver(self) -> int:
+        """rc commands the driver's envelope cut or refused while the drone flew the excitation
+        (each one: the drone did not get what the fit assumes)."""
+        with self.lock:
+            if not self.counters:
+                return 0
+            first, last = self.counters[0], self.counters[-1]
+        fields = ("clamped_speed", "clamped_accel", "refused_fence", "refused_no_pose")
+        return sum(getattr(last, f) - getattr(first, f) for f in fields)
 
     def command(self, action: str) -> None:
         msg = m.DroneCommand(drone=self.drone, action=action, request_id=uuid.uuid4().hex[:16])
@@ -109,37 +126,50 @@ class Identification:
         return wall
 
     def fly(self, stop: threading.Event) -> tuple[np.ndarray, np.ndarray]:
-        """Take off, fly the excitation, land. Returns (K,) send times and (K, 2) setpoints."""
+        """Take off, fly the excitation, land. Returns (K,) send times and (K, 2) setpoints of
+        what was sent: a late loop skips samples rather than sending them in a burst (which
+        the driver's rate limit would cut, and the drone would follow late)."""
         ms = self.mission
         dt = 1.0 / ms.mission.rate_hz
         u = excitation(AMPLITUDE_MPS, HOLD_S, ms.vehicle.max_accel_mps2, dt)
         fence, margin = ms.geofence(), ms.safety.fence_margin_m
         self.command("connect")
         self.command("takeoff")
-        sent = np.full(len(u), np.nan)
+        sent: list[float] = []
+        values: list[np.ndarray] = []
         try:
-            due = time.monotonic()
-            for k, (vx, vy) in enumerate(u):
+            start = time.monotonic()
+            last_at, k = -np.inf, -1
+            while True:
                 if stop.is_set():
                     raise IdentificationError("stopped by the operator")
-                with self.lock:
-                    age = time.monotonic() - self.pose_at
-                    last = self.poses[-1] if self.poses else None
-                if age > POSE_FRESH_S or last is None:
-                    raise IdentificationError(f"{self.drone}: no fresh mocap pose")
-                if fence is not None and not (
-                    fence[0] + margin <= last[1] <= fence[1] - margin
-                    and fence[2] + margin <= last[2] <= fence[3] - margin
-                ):
-                    raise IdentificationError(f"{self.drone}: near the geofence, aborted")
-                sent[k] = self._setpoint(float(vx), float(vy))
-                due += dt
-                stop.wait(max(0.0, due - time.monotonic()))
+                now = time.monotonic()
+                due = int((now - start) / dt)
+                if due >= len(u):
+                    break
+                if due > k and now - last_at >= MIN_GAP * dt:
+                    with self.lock:
+                        age = now - self.pose_at
+                        last = self.poses[-1] if self.poses else None
+                    if age > POSE_FRESH_S or last is None:
+                        raise IdentificationError(f"{self.drone}: no fresh mocap pose")
+                    if fence is not None and not (
+                        fence[0] + margin <= last[1] <= fence[1] - margin
+                        and fence[2] + margin <= last[2] <= fence[3] - margin
+                    ):
+                        raise IdentificationError(f"{self.drone}: near the geofence, aborted")
+                    k, last_at = due, now
+                    sent.append(self._setpoint(float(u[k, 0]), float(u[k, 1])))
+                    values.append(u[k])
+                    wake = start + (k + 1) * dt
+                else:  # the next sample, or the earliest this one may follow the last
+                    wake = max(start + (k + 1) * dt, last_at + MIN_GAP * dt)
+                stop.wait(max(0.0, wake - time.monotonic()))
         finally:
             for _ in range(3):
                 self._setpoint(0.0, 0.0)
             self.command("land")
-        return sent, u
+        return np.array(sent), np.array(values)
 
     def transport_s(self) -> float:
         """Mean setpoint -> rc latency the driver measured during the flight, s."""
@@ -199,6 +229,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"gain {v.gain:g}",
             flush=True,
         )
+        cut = ident.cut_by_driver()
+        if cut:
+            print(
+                f"{drone}: warning: the driver's envelope cut {cut} rc commands of the flight "
+                "(its log says which): the drone did not fly all of what was fitted",
+                flush=True,
+            )
         section = fit.mission_section(transport)
         print(section, flush=True)
         if args.out:

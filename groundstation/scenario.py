@@ -134,7 +134,9 @@ class VehicleSpec(_Strict):
     max_accel_mps2: Positive = 2.0  # tello only: setpoint change limit
     max_climb_mps: Positive = 0.5  # vertical speed limit (executive and driver)
     lag_s: Positive = 0.25  # tello only: first-order velocity response (time constant)
-    dead_time_s: NonNegative = 0.0  # tello only: setpoint -> response delay (bus + radio + drone)
+    # tello only: setpoint -> response delay the controller predicts over (bus + driver, radio,
+    # drone); `identify` prints it as the drone's own dead time + the setpoint -> rc latency
+    dead_time_s: NonNegative = 0.0
     gain: Positive = 1.0  # tello only: speed reached per speed commanded
     compensate: bool = False  # tello only: the controller compensates lag, dead time and gain
 
@@ -146,7 +148,7 @@ class SimulationSpec(_Strict):
     not what the mission assumes."""
 
     vehicle_lag_s: Positive | None = None
-    vehicle_dead_time_s: NonNegative | None = None  # fake Tellos only
+    vehicle_dead_time_s: NonNegative | None = None  # fake Tellos only, from the rc's arrival
     vehicle_gain: Positive | None = None  # fake Tellos only
 
 
