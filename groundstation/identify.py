@@ -17,6 +17,7 @@ Tello driver, its guardian, the range adapter (and the sim backend in a dry run)
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
 import sys
 import threading
@@ -34,6 +35,7 @@ from groundstation.algorithms.identify import (
     VelocityFit,
     excitation,
     fit_velocity_response,
+    pieces_between,
 )
 from groundstation.errors import GroundStationError
 from groundstation.process import add_bus_arguments, bus_config, claim_alive, stop_on_signals
@@ -45,6 +47,9 @@ PROCESS = "executive"  # it is the fleet's one brain while it runs
 AMPLITUDE_MPS = 0.4  # step size: 0.6 m out and back at 1.5 s holds
 HOLD_S = 1.5
 POSE_FRESH_S = 0.5  # no pose this fresh: abort (hover, land); the driver hovers at 0.1 s
+CUTS = ("clamped_speed", "clamped_accel", "refused_fence", "refused_no_pose")
+CUT_SETTLE_S = 0.5  # after a cut the fit waits this long (the longest dead time it fits + 0.1 s)
+MIN_PIECE_S = 1.0  # shorter pieces of the record between cuts are not fitted
 MIN_GAP = 0.75  # setpoints at least this many periods apart: the driver's rate limit (twice
 # the excitation's) lets each step through
 
@@ -62,7 +67,7 @@ class Identification:
         self.poses: list[tuple[float, float, float, float]] = []  # (stamp, x, y, z)
         self.pose_at = -np.inf
         self.latency_ms: list[float] = []  # the driver's setpoint -> rc samples, since takeoff
-        self.counters: list[m.SetpointCounters] = []  # the driver's, first and last in flight
+        self.cuts: list[tuple[float, int]] = []  # (telemetry stamp, the driver's cuts so far)
         self._subs = [
             bus.subscribe(session, keys.pose(fleet, spec.body_name), m.Pose, self._on_pose),
             bus.subscribe(
@@ -99,20 +104,15 @@ class Identification:
         if tm.drone == self.drone and tm.flying:
             with self.lock:
                 self.latency_ms.extend(tm.latency_samples_ms)
-                if self.counters:
-                    self.counters[1] = tm.setpoints
-                else:
-                    self.counters = [tm.setpoints, tm.setpoints]
+                self.cuts.append((tm.stamp, sum(getattr(tm.setpoints, f) for f in CUTS)))
 
-    def cut_by_driver(self) -> int:
-        """rc commands the driver's envelope cut or refused while the drone flew the excitation
-        (each one: the drone did not get what the fit assumes)."""
+    def cut_by_driver(self) -> tuple[int, list[tuple[float, float]]]:
+        """rc commands the driver's envelope cut or refused in flight (the drone did not get
+        what the fit assumes), and the windows (between two telemetry stamps) they fell in."""
         with self.lock:
-            if not self.counters:
-                return 0
-            first, last = self.counters[0], self.counters[-1]
-        fields = ("clamped_speed", "clamped_accel", "refused_fence", "refused_no_pose")
-        return sum(getattr(last, f) - getattr(first, f) for f in fields)
+            cuts = list(self.cuts)
+        windows = [(a, b) for (a, n), (b, k) in itertools.pairwise(cuts) if k > n]
+        return (cuts[-1][1] - cuts[0][1] if cuts else 0), windows
 
     def command(self, action: str) -> None:
         msg = m.DroneCommand(drone=self.drone, action=action, request_id=uuid.uuid4().hex[:16])
@@ -179,9 +179,17 @@ class Identification:
             raise IdentificationError(f"{self.drone}: the driver reported no rc latency")
         return float(np.mean(samples)) / 1e3
 
-    def fit(self, sent: np.ndarray, u: np.ndarray, transport_s: float) -> VelocityFit:
+    def fit(
+        self,
+        sent: np.ndarray,
+        u: np.ndarray,
+        transport_s: float,
+        cut: Sequence[tuple[float, float]] = (),
+    ) -> VelocityFit:
         """Fit to the commands at the times the rc datagrams left (sent + transport_s): the
-        dead time is the drone's own."""
+        dead time is the drone's own. The poses from a `cut` window (the driver cut or refused
+        a command in it) to CUT_SETTLE_S after it are left out: the record is split there,
+        each piece with its own start (the fit's start velocity takes up what the cut did)."""
         with self.lock:
             poses = np.array(self.poses)
         if len(poses) < 10:
@@ -192,7 +200,14 @@ class Identification:
         inside = (poses[:, 0] >= sent[0] - 0.5) & (poses[:, 0] <= sent[-1] + 1.0)
         t, xy = poses[inside, 0], poses[inside, 1:3]
         rc = sent + transport_s
-        return fit_velocity_response([(rc, u[:, a], t, xy[:, a]) for a in (0, 1)])
+        segments = [
+            (rc, u[:, a], t[i], xy[i, a])
+            for i in pieces_between(t, cut, CUT_SETTLE_S, MIN_PIECE_S)
+            for a in (0, 1)
+        ]
+        if not segments:
+            raise IdentificationError(f"{self.drone}: the driver cut too much of the flight")
+        return fit_velocity_response(segments)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -216,7 +231,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             try:
                 sent, u = ident.fly(stop)
                 transport = ident.transport_s()
-                fit = ident.fit(sent, u, transport)
+                cut, windows = ident.cut_by_driver()
+                fit = ident.fit(sent, u, transport, windows)
             finally:
                 ident.close()
                 token.undeclare()
@@ -229,11 +245,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"gain {v.gain:g}",
             flush=True,
         )
-        cut = ident.cut_by_driver()
         if cut:
             print(
-                f"{drone}: warning: the driver's envelope cut {cut} rc commands of the flight "
-                "(its log says which): the drone did not fly all of what was fitted",
+                f"{drone}: warning: the driver's envelope cut or refused {cut} rc commands of "
+                f"the flight (its log says which): the fit left out {len(windows)} stretches "
+                f"of it, each {CUT_SETTLE_S:g} s longer than the cut",
                 flush=True,
             )
         section = fit.mission_section(transport)

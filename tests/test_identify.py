@@ -11,6 +11,7 @@ from groundstation.algorithms.identify import (
     VelocityFit,
     excitation,
     fit_velocity_response,
+    pieces_between,
 )
 from groundstation.scenario import VehicleSpec
 from sim_backend.tello_model import Phase, TelloModel, TelloModelParams
@@ -24,9 +25,11 @@ def fly_model(
     mocap_hz: float = 50.0,
     jitter_s: float = 0.02,
     noise_m: float = 0.002,
+    refused: frozenset[int] = frozenset(),
 ):
     """Fly the Tello model with rc from the (K, 2) setpoints, each arriving up to jitter_s after
-    k dt; sample its position like a mocap at j / mocap_hz with noise_m of white noise."""
+    k dt (those numbered in `refused` replaced by a hover, as the driver's envelope does);
+    sample its position like a mocap at j / mocap_hz with noise_m of white noise."""
     model = TelloModel(params, position=(0.0, 0.0, 1.0))
     model._phase = Phase.FLYING  # already airborne (the takeoff is not what is identified)
     t_cmd = np.arange(len(u)) * dt + rng.uniform(0.0, jitter_s, len(u))
@@ -40,7 +43,8 @@ def fly_model(
         now = t
         if kind == 0:
             model.note_command()  # as the fake Tello does for every command it receives
-            model.rc(round(u[i, 0] * 100), round(u[i, 1] * 100), 0, 0)
+            vx, vy = (0.0, 0.0) if i in refused else u[i]
+            model.rc(round(vx * 100), round(vy * 100), 0, 0)
         else:
             pos[i] = model.position[:2]
     return t_cmd, t_meas, pos + rng.normal(0.0, noise_m, pos.shape)
@@ -73,6 +77,25 @@ def test_a_drift_and_a_moving_start_do_not_bias_the_fit():
     t_cmd, t_meas, pos = fly_model(params, u, 0.05, np.random.default_rng(7))
     moved = pos + np.array([0.03, -0.02]) * t_meas[:, None]  # 3 / 2 cm/s of drift
     fit = fit_velocity_response([(t_cmd, u[:, a], t_meas[20:], moved[20:, a]) for a in (0, 1)])
+    assert abs(fit.dead_time_s - 0.08) <= 0.0025 and fit.lag_s == pytest.approx(0.4, rel=0.02)
+
+
+def test_stretches_the_driver_cut_are_left_out_and_the_rest_fits_unbiased():
+    # The driver hovered the drone for three commands in two of the ramps (no fresh pose):
+    # fitted as if it had flown them, the dead time is 40 ms long; with the record split around
+    # the cuts (the telemetry windows they fell in), each piece starting afresh, it is not.
+    params = TelloModelParams(tau_s=0.4, dead_time_s=0.08)
+    u = excitation(0.4, 1.5, 2.0, 0.05)
+    moving = np.flatnonzero(np.any(np.diff(u, axis=0) != 0, axis=1))
+    refused = frozenset(int(k) + j for k in moving[[3, 20]] for j in range(3))
+    t_cmd, t_meas, pos = fly_model(params, u, 0.05, np.random.default_rng(3), refused=refused)
+    whole = fit_velocity_response([(t_cmd, u[:, a], t_meas, pos[:, a]) for a in (0, 1)])
+    assert abs(whole.dead_time_s - 0.08) > 0.02
+    windows = [(t_cmd[k] - 0.06, t_cmd[k] + 0.04) for k in sorted(refused)]
+    pieces = pieces_between(t_meas, windows, 0.5, 1.0)
+    assert len(pieces) == 3 and all(np.all(np.diff(i) == 1) for i in pieces)
+    segments = [(t_cmd, u[:, a], t_meas[i], pos[i, a]) for i in pieces for a in (0, 1)]
+    fit = fit_velocity_response(segments)
     assert abs(fit.dead_time_s - 0.08) <= 0.0025 and fit.lag_s == pytest.approx(0.4, rel=0.02)
 
 

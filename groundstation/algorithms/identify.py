@@ -11,6 +11,7 @@ grid of (tau, d) zoomed in around the best pair.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,6 +67,20 @@ def excitation(
             cur = cur + np.clip(want - cur, -step, step)
             out.append(cur.copy())
     return np.array(out)
+
+
+def pieces_between(
+    t: np.ndarray, cuts: Sequence[tuple[float, float]], settle_s: float, min_s: float
+) -> list[np.ndarray]:
+    """Indices of the runs of the times t (increasing) outside every [a, b + settle_s] of
+    `cuts` (where the drone did not get what was commanded), each run at least min_s long.
+    Fitted as separate segments, each starts afresh: its own start velocity takes up the cut."""
+    keep = np.ones(len(t), dtype=bool)
+    for a, b in cuts:
+        keep &= (t < a) | (t > b + settle_s)
+    run = np.cumsum(np.diff(keep.astype(int), prepend=0) == 1)  # numbers the kept runs
+    pieces = [np.flatnonzero(keep & (run == i)) for i in np.unique(run[keep])]
+    return [i for i in pieces if t[i[-1]] - t[i[0]] >= min_s]
 
 
 def _step_positions(s: np.ndarray, lag: float) -> np.ndarray:
