@@ -111,7 +111,13 @@ class Identification:
         what the fit assumes), and the windows (between two telemetry stamps) they fell in."""
         with self.lock:
             cuts = list(self.cuts)
-        windows = [(a, b) for (a, n), (b, k) in itertools.pairwise(cuts) if k > n]
+        windows: list[tuple[float, float]] = []
+        for (a, n), (b, k) in itertools.pairwise(cuts):
+            if k > n:  # a cut between these two telemetry messages: one window with the last?
+                if windows and windows[-1][1] >= a:
+                    windows[-1] = (windows[-1][0], b)
+                else:
+                    windows.append((a, b))
         return (cuts[-1][1] - cuts[0][1] if cuts else 0), windows
 
     def command(self, action: str) -> None:
