@@ -3,9 +3,12 @@
 The process takes the executive's place (it claims the executive's token, so it refuses to run
 beside a live executive): it connects and takes off one drone through the normal Tello driver
 (its envelope, watchdog and guardian stay on), flies `excitation` (steps out and back along x
-and y, inside the fence), records the setpoints it sent and the drone's mocap poses, lands it,
-and fits gain, lag and dead time (`groundstation.algorithms.identify`). It prints the mission
-section the operator pastes, and writes it to --out.
+and y, inside the fence), records the setpoints it sent, the drone's mocap poses and the
+driver's setpoint -> rc latency (its telemetry), lands it, and fits gain, lag and dead time
+(`groundstation.algorithms.identify`) to the commands as the drone got them: each setpoint's
+send time plus the mean measured latency, so the dead time is the drone's own (rc datagram ->
+response). It prints the mission section the operator pastes (whose dead_time_s, what the
+controller predicts over, is that plus the latency), and writes it to --out.
 
 Run by the launcher (`groundstation identify MISSION.toml [--drone ID] [--dryrun]`) beside the
 Tello driver, its guardian, the range adapter (and the sim backend in a dry run).
@@ -14,6 +17,7 @@ Tello driver, its guardian, the range adapter (and the sim backend in a dry run)
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
 import sys
 import threading
@@ -31,6 +35,7 @@ from groundstation.algorithms.identify import (
     VelocityFit,
     excitation,
     fit_velocity_response,
+    pieces_between,
 )
 from groundstation.errors import GroundStationError
 from groundstation.process import add_bus_arguments, bus_config, claim_alive, stop_on_signals
@@ -42,6 +47,11 @@ PROCESS = "executive"  # it is the fleet's one brain while it runs
 AMPLITUDE_MPS = 0.4  # step size: 0.6 m out and back at 1.5 s holds
 HOLD_S = 1.5
 POSE_FRESH_S = 0.5  # no pose this fresh: abort (hover, land); the driver hovers at 0.1 s
+CUTS = ("clamped_speed", "clamped_accel", "refused_fence", "refused_no_pose")
+CUT_SETTLE_S = 0.5  # after a cut the fit waits this long (the longest dead time it fits + 0.1 s)
+MIN_PIECE_S = 1.0  # shorter pieces of the record between cuts are not fitted
+MIN_GAP = 0.75  # setpoints at least this many periods apart: the driver's rate limit (twice
+# the excitation's) lets each step through
 
 
 class Identification:
@@ -57,8 +67,15 @@ class Identification:
         self.poses: list[tuple[float, float, float, float]] = []  # (stamp, x, y, z)
         self.pose_at = -np.inf
         self._body = spec.body_name
-        # The sensing frame: every mocap frame (the per-body pose topic is thinned for the UI).
-        self._sub = bus.subscribe(session, keys.sensing(fleet), m.SensingFrame, self._on_frame)
+        self.latency_ms: list[float] = []  # the driver's setpoint -> rc samples, since takeoff
+        self.cuts: list[tuple[float, int]] = []  # (telemetry stamp, the driver's cuts so far)
+        self._subs = [
+            # The sensing frame: every mocap frame (the per-body pose topic is thinned for the UI).
+            bus.subscribe(session, keys.sensing(fleet), m.SensingFrame, self._on_frame),
+            bus.subscribe(
+                session, keys.telemetry(fleet, drone), m.DroneTelemetry, self._on_telemetry
+            ),
+        ]
         self._cmd = bus.Requester(
             session,
             keys.command(fleet, drone),
@@ -72,7 +89,8 @@ class Identification:
         )
 
     def close(self) -> None:
-        self._sub.close()
+        for sub in self._subs:
+            sub.close()
 
     def _on_frame(self, frame: m.SensingFrame) -> None:
         pose = next((p for p in frame.poses if p.body == self._body), None)
@@ -82,6 +100,28 @@ class Identification:
         with self.lock:
             self.poses.append((pose.source_stamp or frame.source_stamp, p.x, p.y, p.z))
             self.pose_at = time.monotonic()
+
+    def _on_telemetry(self, tm: m.DroneTelemetry) -> None:
+        # Our setpoints' source_stamp is their send time: the driver's latency samples are
+        # setpoint sent -> rc datagram left.
+        if tm.drone == self.drone and tm.flying:
+            with self.lock:
+                self.latency_ms.extend(tm.latency_samples_ms)
+                self.cuts.append((tm.stamp, sum(getattr(tm.setpoints, f) for f in CUTS)))
+
+    def cut_by_driver(self) -> tuple[int, list[tuple[float, float]]]:
+        """rc commands the driver's envelope cut or refused in flight (the drone did not get
+        what the fit assumes), and the windows (between two telemetry stamps) they fell in."""
+        with self.lock:
+            cuts = list(self.cuts)
+        windows: list[tuple[float, float]] = []
+        for (a, n), (b, k) in itertools.pairwise(cuts):
+            if k > n:  # a cut between these two telemetry messages: one window with the last?
+                if windows and windows[-1][1] >= a:
+                    windows[-1] = (windows[-1][0], b)
+                else:
+                    windows.append((a, b))
+        return (cuts[-1][1] - cuts[0][1] if cuts else 0), windows
 
     def command(self, action: str) -> None:
         msg = m.DroneCommand(drone=self.drone, action=action, request_id=uuid.uuid4().hex[:16])
@@ -95,39 +135,70 @@ class Identification:
         return wall
 
     def fly(self, stop: threading.Event) -> tuple[np.ndarray, np.ndarray]:
-        """Take off, fly the excitation, land. Returns (K,) send times and (K, 2) setpoints."""
+        """Take off, fly the excitation, land. Returns (K,) send times and (K, 2) setpoints of
+        what was sent: a late loop skips samples rather than sending them in a burst (which
+        the driver's rate limit would cut, and the drone would follow late)."""
         ms = self.mission
         dt = 1.0 / ms.mission.rate_hz
         u = excitation(AMPLITUDE_MPS, HOLD_S, ms.vehicle.max_accel_mps2, dt)
         fence, margin = ms.geofence(), ms.safety.fence_margin_m
         self.command("connect")
         self.command("takeoff")
-        sent = np.full(len(u), np.nan)
+        sent: list[float] = []
+        values: list[np.ndarray] = []
         try:
-            due = time.monotonic()
-            for k, (vx, vy) in enumerate(u):
+            start = time.monotonic()
+            last_at, k = -np.inf, -1
+            while True:
                 if stop.is_set():
                     raise IdentificationError("stopped by the operator")
-                with self.lock:
-                    age = time.monotonic() - self.pose_at
-                    last = self.poses[-1] if self.poses else None
-                if age > POSE_FRESH_S or last is None:
-                    raise IdentificationError(f"{self.drone}: no fresh mocap pose")
-                if fence is not None and not (
-                    fence[0] + margin <= last[1] <= fence[1] - margin
-                    and fence[2] + margin <= last[2] <= fence[3] - margin
-                ):
-                    raise IdentificationError(f"{self.drone}: near the geofence, aborted")
-                sent[k] = self._setpoint(float(vx), float(vy))
-                due += dt
-                stop.wait(max(0.0, due - time.monotonic()))
+                now = time.monotonic()
+                due = int((now - start) / dt)
+                if due >= len(u):
+                    break
+                if due > k and now - last_at >= MIN_GAP * dt:
+                    with self.lock:
+                        age = now - self.pose_at
+                        last = self.poses[-1] if self.poses else None
+                    if age > POSE_FRESH_S or last is None:
+                        raise IdentificationError(f"{self.drone}: no fresh mocap pose")
+                    if fence is not None and not (
+                        fence[0] + margin <= last[1] <= fence[1] - margin
+                        and fence[2] + margin <= last[2] <= fence[3] - margin
+                    ):
+                        raise IdentificationError(f"{self.drone}: near the geofence, aborted")
+                    k, last_at = due, now
+                    sent.append(self._setpoint(float(u[k, 0]), float(u[k, 1])))
+                    values.append(u[k])
+                    wake = start + (k + 1) * dt
+                else:  # the next sample, or the earliest this one may follow the last
+                    wake = max(start + (k + 1) * dt, last_at + MIN_GAP * dt)
+                stop.wait(max(0.0, wake - time.monotonic()))
         finally:
             for _ in range(3):
                 self._setpoint(0.0, 0.0)
             self.command("land")
-        return sent, u
+        return np.array(sent), np.array(values)
 
-    def fit(self, sent: np.ndarray, u: np.ndarray) -> VelocityFit:
+    def transport_s(self) -> float:
+        """Mean setpoint -> rc latency the driver measured during the flight, s."""
+        with self.lock:
+            samples = list(self.latency_ms)
+        if not samples:
+            raise IdentificationError(f"{self.drone}: the driver reported no rc latency")
+        return float(np.mean(samples)) / 1e3
+
+    def fit(
+        self,
+        sent: np.ndarray,
+        u: np.ndarray,
+        transport_s: float,
+        cut: Sequence[tuple[float, float]] = (),
+    ) -> VelocityFit:
+        """Fit to the commands at the times the rc datagrams left (sent + transport_s): the
+        dead time is the drone's own. The poses from a `cut` window (the driver cut or refused
+        a command in it) to CUT_SETTLE_S after it are left out: the record is split there,
+        each piece with its own start (the fit's start velocity takes up what the cut did)."""
         with self.lock:
             poses = np.array(self.poses)
         if len(poses) < 10:
@@ -137,8 +208,15 @@ class Identification:
         poses = poses[keep]
         inside = (poses[:, 0] >= sent[0] - 0.5) & (poses[:, 0] <= sent[-1] + 1.0)
         t, xy = poses[inside, 0], poses[inside, 1:3]
-        vel = np.gradient(xy, t, axis=0)
-        return fit_velocity_response([(sent, u[:, a], t, vel[:, a]) for a in (0, 1)])
+        rc = sent + transport_s
+        segments = [
+            (rc, u[:, a], t[i], xy[i, a])
+            for i in pieces_between(t, cut, CUT_SETTLE_S, MIN_PIECE_S)
+            for a in (0, 1)
+        ]
+        if not segments:
+            raise IdentificationError(f"{self.drone}: the driver cut too much of the flight")
+        return fit_velocity_response(segments)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -161,19 +239,29 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("identify ready", file=sys.stderr, flush=True)
             try:
                 sent, u = ident.fly(stop)
-                fit = ident.fit(sent, u)
+                transport = ident.transport_s()
+                cut, windows = ident.cut_by_driver()
+                fit = ident.fit(sent, u, transport, windows)
             finally:
                 ident.close()
                 token.undeclare()
         v = mission.vehicle
         print(
             f"{drone}: gain {fit.gain:.3f}, lag {fit.lag_s:.3f} s, dead time "
-            f"{fit.dead_time_s:.3f} s (fit rmse {fit.rmse_mps:.3f} m/s over {fit.samples} "
-            f"points); the mission assumes lag {v.lag_s:g} s, dead time {v.dead_time_s:g} s, "
+            f"{fit.dead_time_s:.3f} s (rc datagram -> response), setpoint -> rc latency "
+            f"{transport * 1e3:.1f} ms (fit rmse {fit.rmse_m * 1e3:.1f} mm over {fit.samples} "
+            f"poses); the mission assumes lag {v.lag_s:g} s, dead time {v.dead_time_s:g} s, "
             f"gain {v.gain:g}",
             flush=True,
         )
-        section = fit.mission_section()
+        if cut:
+            print(
+                f"{drone}: warning: the driver's envelope cut or refused {cut} rc commands of "
+                f"the flight (its log says which): the fit left out {len(windows)} stretches "
+                f"of it, each {CUT_SETTLE_S:g} s longer than the cut",
+                flush=True,
+            )
+        section = fit.mission_section(transport)
         print(section, flush=True)
         if args.out:
             Path(args.out).write_text(section)
