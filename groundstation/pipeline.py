@@ -207,11 +207,15 @@ class EncirclementPipeline:
         obstacle_radius: np.ndarray,
         *,
         sample_dt_s: float | None = None,
+        data_age_s: float = 0.0,
     ) -> StepOutput:
         """Estimate every target from `frame`, then compute u and the velocity setpoint.
 
         sample_dt_s: time between this frame's samples and the previous frame's (the live
         system's mocap stamps); the estimator predicts over it. Default: dt_s.
+        data_age_s: how old the frame's samples are now (live: mocap sample -> this step); with
+        compensation the law acts on the state predicted over it plus the vehicle's dead time
+        (which `identify` measured from the setpoint's sending: together, sample -> motion).
 
         A drone whose position or velocity is not plausible data (non-finite, beyond 100 km or
         1 km/s) takes no part in this step and gets a zero setpoint.
@@ -263,6 +267,8 @@ class EncirclementPipeline:
             shape_r, lead, rate = np.full(self.n_drones, rho), np.zeros(self.n_drones), None
         compensate = self.path_model == "velocity" and self.vehicle_response is not None
         lag, dead, gain = self.vehicle_response if compensate else (0.0, 0.0, 1.0)
+        if compensate:
+            dead += data_age_s
         if compensate:  # where drones and targets will be when this setpoint takes effect
             law_pos = drone_pos + dead * drone_vel
             target_xy = target_xy + dead * target_v

@@ -47,3 +47,33 @@ def test_an_uncertain_targets_pair_turns_faster_up_to_the_fastest_orbit():
     assert orbit_rate_after_steps([], 5.0) == pytest.approx(fastest)
     # The aid off (fastest orbit no faster than the paper's): the paper's rate whatever the std.
     assert orbit_rate_after_steps(["controller.fastest_orbit_s=40"], 5.0) == pytest.approx(w)
+
+
+def one_velocity_step(sets: list[str], data_age_s: float) -> np.ndarray:
+    """paper-experiment's velocity pipeline, one step from the start layout with the drones
+    moving: its (N, 3) setpoints when the frame is data_age_s old."""
+    sc = load_scenario("paper-experiment", sets)
+    pipe = build_pipeline(sc, path_model="velocity")
+    rng = np.random.default_rng(1)
+    pos = np.array([d.position for d in sc.drones], dtype=float)
+    targets = np.array([t.position for t in sc.targets], dtype=float)
+    q = np.full(len(pos), 0.005)
+    frame = RangeFrame(sense_ranges(pos, targets, sc.sensing.r2_m, 0.005, 4, rng), pos[:, :2], q)
+    pipe.assign(pos, frame, rng)
+    vel = np.tile([0.2, -0.1, 0.0], (len(pos), 1))
+    obstacles = np.zeros((0, 2)), np.zeros(0)
+    out = pipe.step(3.0, sc.dt_s, pos, vel, frame, *obstacles, data_age_s=data_age_s)
+    return out.velocity_setpoint
+
+
+def test_compensation_predicts_over_the_datas_age_as_over_the_dead_time():
+    # The law acts on the state the setpoint meets: mocap data 40 ms old under a 60 ms dead
+    # time is the same as fresh data under 100 ms; without compensation (the paper's law) the
+    # age changes nothing.
+    comp = ["vehicle.compensate=true", "vehicle.lag_s=0.3"]
+    aged = one_velocity_step([*comp, "vehicle.dead_time_s=0.06"], 0.04)
+    fresh = one_velocity_step([*comp, "vehicle.dead_time_s=0.10"], 0.0)
+    assert np.abs(aged - one_velocity_step([*comp, "vehicle.dead_time_s=0.06"], 0.0)).max() > 1e-3
+    np.testing.assert_allclose(aged, fresh, atol=1e-12)
+    plain = one_velocity_step([], 0.0)
+    np.testing.assert_array_equal(one_velocity_step([], 0.04), plain)

@@ -44,6 +44,7 @@ TRUTH_WINDOW_S = 0.5  # a target pose older than this is not the truth any more
 SCAN_DPS = 20.0  # camera ranging: drones turn at this rate (CCW) to find the targets' markers
 ASSIGN_MEMORY_S = 6.0  # camera ranging: CBAA uses ranges seen this recently while turning
 FACE_MEMORY_S = 0.5  # camera ranging: a drone faces where a camera saw its target this recently
+MAX_PREDICTED_AGE_S = 0.2  # compensation predicts over at most this much of the data's age
 
 
 @dataclass(frozen=True)
@@ -314,7 +315,7 @@ class ExecutiveCore:
             self._set_phase("encircle", now)
             self.encircle_since = now
         if self.phase == "encircle":
-            setpoint = self._encircle(now, dt, frame, fresh, flying, stamp)
+            setpoint = self._encircle(now, dt, frame, fresh, flying, stamp, wall)
             if (
                 self.auto
                 and self.encircle_since is not None
@@ -562,7 +563,7 @@ class ExecutiveCore:
             self._take_out(now, d, why)
 
     # ---- encirclement ------------------------------------------------------------------------
-    def _encircle(self, now, dt, frame, fresh, flying, stamp) -> np.ndarray:
+    def _encircle(self, now, dt, frame, fresh, flying, stamp, wall) -> np.ndarray:
         pipe = self.pipeline
         # A drone with stale mocap holds (zero setpoint) but keeps its target for a while.
         available = flying & np.array([d not in self.grounded for d in self.drone_ids])
@@ -599,6 +600,8 @@ class ExecutiveCore:
             self.obs_xy,
             self.obs_r,
             sample_dt_s=float(np.clip(sample_dt, 1e-3, 4.0 * dt)),
+            # mocap sample -> now: with [vehicle] compensate, predicted over with the dead time
+            data_age_s=float(np.clip(wall - stamp, 0.0, MAX_PREDICTED_AGE_S)),
         )
         setpoint = np.where((available & fresh)[:, None], out.velocity_setpoint, 0.0)
         self._to_record = dt  # errors and health: in `account`, after the setpoints left
