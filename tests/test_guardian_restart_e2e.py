@@ -99,6 +99,13 @@ def test_guardian_kill_9_flight_goes_on_warned_restarted_and_still_catches_a_dri
         assert 0.2 <= inc["uncommanded_s"] <= 0.5 and abs(inc["since_s"] - t) < 1.0, inc
 
 
+RESOLVED_AFTER_RESTART = (
+    "hovered it, re-synced (encircle)",
+    "hovered it, then landed it (land command)",
+    "landed it (land command)",
+)
+
+
 def test_driver_and_guardian_kill_9_the_restarted_driver_hovers_and_resyncs(tmp_path):
     with DemoRun(tmp_path, duration_s=25, base_octet=240) as run:
         encircling_for(run, moment(kill_seed(11)))
@@ -119,7 +126,10 @@ def test_driver_and_guardian_kill_9_the_restarted_driver_hovers_and_resyncs(tmp_
     assert sorted(by_driver) == ["tello1", "tello2", "tello3", "tello4"], report["incidents"]
     for drone, (hover, _) in times.items():
         inc = by_driver[drone]
-        assert inc["outcome"] == "hovered it, re-synced (encircle)", inc
+        # Re-synced with the encircling executive; or, when the executive's land for the
+        # taken-out drone (re-sent every second) reached the restarted driver before the phase
+        # or before the adoption, landed. Never left "re-syncing".
+        assert inc["outcome"] in RESOLVED_AFTER_RESTART, inc
         # what the operator is told matches the truth: from the last rc to the hover
         assert abs(inc["uncommanded_s"] - hover) <= 0.4, (inc, hover)
         assert abs(inc["since_s"] - t) <= 0.5, inc

@@ -378,3 +378,52 @@ def test_a_fresh_driver_hovers_a_drone_it_finds_flying_then_follows_the_executiv
             loop.join(10)
             sub.close()
             node.close()
+
+
+def test_a_land_command_before_the_restarted_driver_adopts_its_drone_ends_in_landed():
+    """The executive's land (re-sent until acknowledged) can reach a restarted driver before its
+    loop has adopted the airborne drone: the adoption then neither hovers the landing drone nor
+    leaves its incident "re-syncing" for ever; it says the drone was landed."""
+    mission = load_scenario("paper-experiment")
+    state_port, hub = free_port(2), free_port()
+    addresses = {d.id: f"127.0.0.{ADOPT_BASE + i}" for i, d in enumerate(mission.drones[:2])}
+    d = next(iter(addresses))
+    stop = threading.Event()
+    with (
+        FakeTelloFleet(
+            2, base_ip_last_octet=ADOPT_BASE, state_target=("127.0.0.1", state_port)
+        ) as fleet,
+        bus.open_session(bus.BusConfig.hub(hub)) as session,
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as old_driver,
+    ):
+        threading.Thread(target=fleet.run, args=(stop,), daemon=True).start()
+        for text in ("command", "takeoff"):  # the driver before this one, now dead
+            old_driver.sendto(text.encode(), (addresses[d], 8889))
+        assert wait_until(lambda: fleet[0].model.phase == Phase.FLYING, 10.0)
+        node = TelloDriverNode(
+            mission,
+            addresses,
+            session,
+            fleet=FLEET,
+            link_kwargs={"state_port": state_port, "command_port": 0},
+            predecessor_exit_s=time.time(),
+        )
+        node.start()
+        acks = []
+        threading.Thread(
+            target=lambda: acks.append(command(session, d, "land")), daemon=True
+        ).start()
+        assert wait_until(lambda: node.drones[d].landing, 5.0)  # the land is under way
+        loop = threading.Thread(target=node.run, args=(stop,), daemon=True)
+        loop.start()
+        try:
+            assert wait_until(lambda: fleet[0].model.phase == Phase.GROUNDED, 15.0)
+            assert wait_until(lambda: acks, 5.0) and acks[0].ok
+            rt = node.drones[d]
+            assert rt.held_since is None
+            assert rt.incident is not None and rt.incident.outcome == "landed it (land command)"
+            assert fleet[0].applied_count("rc") == 0  # never sent a hover while it landed
+        finally:
+            stop.set()
+            loop.join(10)
+            node.close()

@@ -302,18 +302,26 @@ class TelloDriverNode:
             rt.landing = True
             if reason:
                 rt.failsafe = reason
-            if rt.held_since is not None:  # landed while held for re-sync: that ends the hold
-                rt.held_since = None
-                inc = rt.incident
-                if inc is not None and inc.by == "driver":
-                    outcome = f"hovered it, then landed it ({reason or 'land command'})"
-                    rt.incident = msgspec.structs.replace(inc, outcome=outcome)
+            self._end_hold_landed(rt, reason)
         try:
             self.link.land(drone)
         finally:
             with self.lock:
                 rt.landing = False
                 rt.setpoint = None
+                self._end_hold_landed(rt, reason)  # a hold that began while it landed
+
+    @staticmethod
+    def _end_hold_landed(rt: _DroneRuntime, reason: str) -> None:
+        """Landed while held for re-sync (under the lock): that ends the hold, and its incident
+        says so."""
+        if rt.held_since is None:
+            return
+        rt.held_since = None
+        inc = rt.incident
+        if inc is not None and inc.by == "driver":
+            outcome = f"hovered it, then landed it ({reason or 'land command'})"
+            rt.incident = msgspec.structs.replace(inc, outcome=outcome)
 
     def _land_in_background(self, drone: str, reason: str) -> None:
         rt = self.drones[drone]
@@ -537,15 +545,21 @@ class TelloDriverNode:
             return
         since = self.predecessor_exit_s
         uncommanded = None if since is None else max(0.0, time.time() - since)
-        self._hold(drone, time.monotonic())
+        rt = self.drones[drone]
         with self.lock:
-            self.drones[drone].incident = m.Incident(
+            landing = rt.landing  # the executive's land came before this adoption
+            outcome = "landed it (land command)" if landing else "hovered it, re-syncing"
+            rt.incident = m.Incident(
                 since_s=since,
                 uncommanded_s=uncommanded,
                 by="driver",
                 cause="driver restarted",
-                outcome="hovered it, re-syncing",
+                outcome=outcome,
             )
+        if landing:
+            log.warning("%s: found airborne at start, already landing it", drone)
+            return
+        self._hold(drone, time.monotonic())
         log.warning("%s: found airborne at start: hover, then re-sync with the executive", drone)
 
     def _resync_after_stall(self, gap_s: float) -> None:
