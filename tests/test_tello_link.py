@@ -181,6 +181,24 @@ def test_retry_accepts_the_late_reply_of_the_same_command() -> None:
         assert fake.applied_count("command") == 2
 
 
+def test_a_lost_takeoff_or_land_ok_is_settled_by_the_drones_state_without_a_retry() -> None:
+    # The `ok` is lost (arrives long after the timeout): the drone's own state says the motion
+    # happened, so the link neither waits out its retries nor repeats the motion command.
+    with setup(1, command_timeout_s=0.3, motion_timeout_s=2.0, retries=2) as (link, fleet, _):
+        fake = fleet[0]
+        link.connect("d0")
+        fake.reply_delay_s = 5.0
+        t0 = time.monotonic()
+        link.takeoff("d0")
+        assert time.monotonic() - t0 < 3.0  # one attempt, not three
+        assert fake.model.phase == Phase.FLYING and link.is_flying("d0")
+        link.land("d0")
+        assert not link.is_flying("d0")  # its state: height <= 0.1 m, the last cm still to go
+        assert fake.wait_until(lambda f: f.model.phase == Phase.GROUNDED, 2.0)
+        assert (fake.applied_count("takeoff"), fake.applied_count("land")) == (1, 1)
+        assert link.stats("d0").timeouts == 2
+
+
 def test_error_reply_raises_command_rejected() -> None:
     with setup(1) as (link, fleet, _):
         link.connect("d0")

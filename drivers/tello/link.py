@@ -342,7 +342,11 @@ class TelloFleetLink:
             was_flying = d.flying
             d.flying = True  # from now on it may be airborne: keep it alive
         try:
-            self._command(d, "takeoff", self.motion_timeout_s)
+            # A lost `ok`: after a timed-out attempt, a drone whose fresh state shows it airborne
+            # has taken off (a repeated `takeoff` would only be refused in the air).
+            self._command(
+                d, "takeoff", self.motion_timeout_s, settled=lambda: self._fresh(d, False)
+            )
         except CommandRejected:
             with d.cond:
                 d.flying = was_flying
@@ -357,7 +361,7 @@ class TelloFleetLink:
         """
         d = self._drone(drone_id)
         try:
-            self._command(d, "land", self.motion_timeout_s)
+            self._command(d, "land", self.motion_timeout_s, settled=lambda: self._fresh(d, True))
         except LinkError:
             if not self._wait_grounded(d, self.motion_timeout_s):
                 raise
@@ -365,13 +369,16 @@ class TelloFleetLink:
         with d.cond:
             d.flying = False
 
-    def _wait_grounded(self, d: _Drone, timeout_s: float) -> bool:
-        def grounded() -> bool:
-            st = d.state
-            return st is not None and self._clock() - st.received_at < 0.5 and on_the_ground(st)
-
+    def _fresh(self, d: _Drone, grounded: bool) -> bool:
+        """The drone's state is fresh (< 0.5 s) and shows it on the ground (or airborne)."""
         with d.cond:
-            return d.cond.wait_for(grounded, timeout_s)
+            st = d.state
+            fresh = st is not None and self._clock() - st.received_at < 0.5
+            return fresh and on_the_ground(st) == grounded
+
+    def _wait_grounded(self, d: _Drone, timeout_s: float) -> bool:
+        with d.cond:
+            return d.cond.wait_for(lambda: self._fresh(d, True), timeout_s)
 
     def emergency(self, drone_id: str) -> None:
         """Stop the motors. Sent at once even if another request is waiting; then waits for ok."""
@@ -527,14 +534,28 @@ class TelloFleetLink:
             d.n["commands_sent"] += 1
         return t
 
-    def _command(self, d: _Drone, command: str, timeout_s: float) -> None:
-        reply = self._request(d, command, timeout_s)
+    def _command(
+        self,
+        d: _Drone,
+        command: str,
+        timeout_s: float,
+        settled: Callable[[], bool] | None = None,
+    ) -> None:
+        """Send `command` and require `ok`. `settled`: after an attempt timed out, the drone's
+        own state shows the command done (its `ok` was lost): no retry."""
+        reply = self._request(d, command, timeout_s, settled)
         if reply.lower() != OK:
             with d.cond:
                 d.n["rejected"] += 1
             raise CommandRejected(f"{d.id}: {command!r} answered {reply!r}")
 
-    def _request(self, d: _Drone, command: str, timeout_s: float) -> str:
+    def _request(
+        self,
+        d: _Drone,
+        command: str,
+        timeout_s: float,
+        settled: Callable[[], bool] | None = None,
+    ) -> str:
         attempts = 1 + self.retries
         for attempt in range(1, attempts + 1):
             reply = self._request_once(d, command, timeout_s, retry=attempt > 1)
@@ -543,6 +564,11 @@ class TelloFleetLink:
                     with d.cond:
                         d.owed.append(_Owed(command, time.monotonic() + self.stale_window_s))
                 return reply
+            if settled is not None and settled():
+                log.warning("%s: %r not acknowledged, but its state shows it done", d.id, command)
+                with d.cond:
+                    d.n["settled_by_state"] += 1
+                return OK
             if attempt < attempts:
                 log.info("%s: no reply to %r, retry %d/%d", d.id, command, attempt, self.retries)
         raise CommandTimeout(
