@@ -1,9 +1,12 @@
 """The Tello driver process logic on the bus, against fake Tellos over real UDP."""
 
+import contextlib
 import socket
 import threading
 import time
 import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -13,7 +16,7 @@ from drivers.tello.watchdog import SetpointWatchdog
 from groundstation import bus, keys
 from groundstation import messages as m
 from groundstation.launcher import free_port
-from groundstation.scenario import load_scenario
+from groundstation.scenario import Scenario, load_scenario
 from sim_backend.fake_tello import FakeTelloFleet
 from sim_backend.tello_model import Phase
 
@@ -298,15 +301,42 @@ def test_a_replayed_setpoint_is_dropped_and_moves_nothing(rig):
 ADOPT_BASE = 242  # 127.0.0.242-243
 
 
-@pytest.mark.parametrize("phase", [None, "encircle"])
-def test_a_fresh_driver_hovers_a_drone_it_finds_flying_then_follows_the_executive(phase):
-    """A driver started while a drone flies at its last rc (its predecessor crashed, no guardian
-    left): rc 0 at once; with the executive encircling it takes setpoints again, with no word from
-    any executive it lands it. Either way the incident is in its telemetry."""
+@dataclass
+class LeftFlying:
+    """Two fake Tellos on the bus's hub; the first flies, taken off by a driver now dead."""
+
+    mission: Scenario
+    addresses: dict[str, str]
+    drone: str
+    fleet: FakeTelloFleet
+    session: object
+    state_port: int
+    stop: threading.Event
+    old_driver: socket.socket
+
+    def old_driver_sends(self, text: str) -> None:
+        self.old_driver.sendto(text.encode(), (self.addresses[self.drone], 8889))
+
+    def restarted_driver(self, *, predecessor_exit_s: float) -> TelloDriverNode:
+        """The driver started after that one (started, its loop not yet running)."""
+        node = TelloDriverNode(
+            self.mission,
+            self.addresses,
+            self.session,
+            fleet=FLEET,
+            link_kwargs={"state_port": self.state_port, "command_port": 0},
+            predecessor_exit_s=predecessor_exit_s,
+        )
+        node.start()
+        return node
+
+
+@contextlib.contextmanager
+def drone_left_flying(*, poses: bool) -> Iterator[LeftFlying]:
+    """`LeftFlying`, physics running (and mocap poses of both drones, with `poses`)."""
     mission = load_scenario("paper-experiment")
     state_port, hub = free_port(2), free_port()
     addresses = {d.id: f"127.0.0.{ADOPT_BASE + i}" for i, d in enumerate(mission.drones[:2])}
-    d = next(iter(addresses))
     stop = threading.Event()
     with (
         FakeTelloFleet(
@@ -316,27 +346,36 @@ def test_a_fresh_driver_hovers_a_drone_it_finds_flying_then_follows_the_executiv
         socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as old_driver,
     ):
         threading.Thread(target=fleet.run, args=(stop,), daemon=True).start()
-        threading.Thread(
-            target=publish_poses, args=(session, fleet, list(addresses), stop), daemon=True
-        ).start()
+        if poses:
+            threading.Thread(
+                target=publish_poses, args=(session, fleet, list(addresses), stop), daemon=True
+            ).start()
+        left = LeftFlying(
+            mission, addresses, next(iter(addresses)), fleet, session, state_port, stop, old_driver
+        )
         for text in ("command", "takeoff"):  # the driver before this one, now dead
-            old_driver.sendto(text.encode(), (addresses[d], 8889))
-        assert wait_until(lambda: fleet[0].model.phase == Phase.FLYING, 10.0)
-        old_driver.sendto(b"rc 40 0 0 0", (addresses[d], 8889))
+            left.old_driver_sends(text)
+        try:
+            assert wait_until(lambda: fleet[0].model.phase == Phase.FLYING, 10.0)
+            yield left
+        finally:
+            stop.set()
+
+
+@pytest.mark.parametrize("phase", [None, "encircle"])
+def test_a_fresh_driver_hovers_a_drone_it_finds_flying_then_follows_the_executive(phase):
+    """A driver started while a drone flies at its last rc (its predecessor crashed, no guardian
+    left): rc 0 at once; with the executive encircling it takes setpoints again, with no word from
+    any executive it lands it. Either way the incident is in its telemetry."""
+    with drone_left_flying(poses=True) as left:
+        fleet, session, d, stop = left.fleet, left.session, left.drone, left.stop
+        left.old_driver_sends("rc 40 0 0 0")
         assert wait_until(lambda: fleet[0].model.rc_command == (40, 0, 0, 0), 1.0)
         died = time.time()
         exec_state = bus.Publisher(session, keys.exec_state(FLEET), m.ExecutiveState, src="ex")
         telemetry = []
         sub = bus.subscribe(session, keys.telemetry(FLEET, d), m.DroneTelemetry, telemetry.append)
-        node = TelloDriverNode(
-            mission,
-            addresses,
-            session,
-            fleet=FLEET,
-            link_kwargs={"state_port": state_port, "command_port": 0},
-            predecessor_exit_s=died,
-        )
-        node.start()
+        node = left.restarted_driver(predecessor_exit_s=died)
         started = time.monotonic()
         loop = threading.Thread(target=node.run, args=(stop,), daemon=True)
         loop.start()
@@ -384,31 +423,9 @@ def test_a_land_command_before_the_restarted_driver_adopts_its_drone_ends_in_lan
     """The executive's land (re-sent until acknowledged) can reach a restarted driver before its
     loop has adopted the airborne drone: the adoption then neither hovers the landing drone nor
     leaves its incident "re-syncing" for ever; it says the drone was landed."""
-    mission = load_scenario("paper-experiment")
-    state_port, hub = free_port(2), free_port()
-    addresses = {d.id: f"127.0.0.{ADOPT_BASE + i}" for i, d in enumerate(mission.drones[:2])}
-    d = next(iter(addresses))
-    stop = threading.Event()
-    with (
-        FakeTelloFleet(
-            2, base_ip_last_octet=ADOPT_BASE, state_target=("127.0.0.1", state_port)
-        ) as fleet,
-        bus.open_session(bus.BusConfig.hub(hub)) as session,
-        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as old_driver,
-    ):
-        threading.Thread(target=fleet.run, args=(stop,), daemon=True).start()
-        for text in ("command", "takeoff"):  # the driver before this one, now dead
-            old_driver.sendto(text.encode(), (addresses[d], 8889))
-        assert wait_until(lambda: fleet[0].model.phase == Phase.FLYING, 10.0)
-        node = TelloDriverNode(
-            mission,
-            addresses,
-            session,
-            fleet=FLEET,
-            link_kwargs={"state_port": state_port, "command_port": 0},
-            predecessor_exit_s=time.time(),
-        )
-        node.start()
+    with drone_left_flying(poses=False) as left:
+        fleet, session, d, stop = left.fleet, left.session, left.drone, left.stop
+        node = left.restarted_driver(predecessor_exit_s=time.time())
         acks = []
         threading.Thread(
             target=lambda: acks.append(command(session, d, "land")), daemon=True
