@@ -345,7 +345,10 @@ class TelloFleetLink:
             # A lost `ok`: after a timed-out attempt, a drone whose fresh state shows it airborne
             # has taken off (a repeated `takeoff` would only be refused in the air).
             self._command(
-                d, "takeoff", self.motion_timeout_s, settled=lambda: self._fresh(d, False)
+                d,
+                "takeoff",
+                self.motion_timeout_s,
+                settled=lambda: self._state_shows(d, grounded=False),
             )
         except CommandRejected:
             with d.cond:
@@ -361,7 +364,12 @@ class TelloFleetLink:
         """
         d = self._drone(drone_id)
         try:
-            self._command(d, "land", self.motion_timeout_s, settled=lambda: self._fresh(d, True))
+            self._command(
+                d,
+                "land",
+                self.motion_timeout_s,
+                settled=lambda: self._state_shows(d, grounded=True),
+            )
         except LinkError:
             if not self._wait_grounded(d, self.motion_timeout_s):
                 raise
@@ -369,7 +377,7 @@ class TelloFleetLink:
         with d.cond:
             d.flying = False
 
-    def _fresh(self, d: _Drone, grounded: bool) -> bool:
+    def _state_shows(self, d: _Drone, *, grounded: bool) -> bool:
         """The drone's state is fresh (< 0.5 s) and shows it on the ground (or airborne)."""
         with d.cond:
             st = d.state
@@ -378,7 +386,7 @@ class TelloFleetLink:
 
     def _wait_grounded(self, d: _Drone, timeout_s: float) -> bool:
         with d.cond:
-            return d.cond.wait_for(lambda: self._fresh(d, True), timeout_s)
+            return d.cond.wait_for(lambda: self._state_shows(d, grounded=True), timeout_s)
 
     def emergency(self, drone_id: str) -> None:
         """Stop the motors. Sent at once even if another request is waiting; then waits for ok."""
