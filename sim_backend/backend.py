@@ -509,7 +509,6 @@ class SimBackend:
         world = self.world
         t0 = time.monotonic()  # simulated time t is the instant t0 + t
         world.fleet.set_model_epoch(t0 - world.t)
-        wall_offset = time.time() - time.monotonic()  # wall = monotonic + offset
         k_phys, k_mocap, k_truth = 1, 0, 0
         frame = 0
         while not stop.is_set():
@@ -540,7 +539,9 @@ class SimBackend:
                     k_phys += 1
                 elif t_ev == t_mocap:
                     k_mocap += 1
-                    self._sample_wall = t0 + t_ev + wall_offset
+                    # The sample instant on the wall clock as it reads now (it may be slewed
+                    # against the monotonic one: a fixed offset drifted 5 ms/s on this VM).
+                    self._sample_wall = time.time() - (time.monotonic() - (t0 + t_ev))
                     if self._mocap_pub.put(m.MocapFrame(frame=frame, bodies=world.mocap_bodies())):
                         self.frames_published += 1
                     frame += 1
