@@ -76,6 +76,11 @@ def _wrap_deg(a: float) -> float:
     return (a + 180.0) % 360.0 - 180.0
 
 
+def _clamp(x: float, limit: float) -> float:
+    """x within [-limit, limit]."""
+    return min(max(x, -limit), limit)
+
+
 class TelloModel:
     """One Tello in the world frame. Not thread-safe: callers serialise access."""
 
@@ -299,17 +304,19 @@ class TelloModel:
         return fwd, right
 
     def _rc_velocity(self) -> tuple[np.ndarray, float]:
+        # Scalars, not np.clip and 3-vectors: the sim steps every drone at 100 Hz, and this ran
+        # at ~6 us a call (the same floats either way).
         pr = self.params
         a, b, c, d = self._rc_applied
         k = pr.gain / pr.stick_per_mps
-        vr = float(np.clip(a * k, -pr.max_speed_mps, pr.max_speed_mps))
-        vf = float(np.clip(b * k, -pr.max_speed_mps, pr.max_speed_mps))
-        vz = float(np.clip(c / pr.stick_per_mps_z, -pr.max_vz_mps, pr.max_vz_mps))
-        rate = float(np.clip(d / pr.stick_per_dps, -pr.max_yaw_rate_dps, pr.max_yaw_rate_dps))
-        fwd, right = self._body_axes()
-        v = vr * right + vf * fwd
-        v[2] = vz
-        return v, rate
+        vr = _clamp(a * k, pr.max_speed_mps)
+        vf = _clamp(b * k, pr.max_speed_mps)
+        vz = _clamp(c / pr.stick_per_mps_z, pr.max_vz_mps)
+        rate = _clamp(d / pr.stick_per_dps, pr.max_yaw_rate_dps)
+        psi = math.radians(self._yaw)
+        sin, cos = math.sin(psi), math.cos(psi)
+        # vr * right + vf * fwd (see _body_axes)
+        return np.array([vr * cos + vf * sin, vr * -sin + vf * cos, vz]), rate
 
     def _lag(self, v_cmd: np.ndarray, dt: float) -> None:
         # Exact first-order response over dt (dt-independent).
