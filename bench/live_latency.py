@@ -8,8 +8,11 @@ bus_in: -> executive has it; executive: -> setpoint published; bus_out: -> drive
 -> rc sent; stamps the messages carry, one host's clock) and each process's CPU use. Right
 before each demo, in the same run, the raw Zenoh floor: publish -> subscriber callback -> publish
 back between two loopback peer sessions (half the round trip is the one-way floor); the ratio is
-latency p99 / floor p99. The machine is shared: each run prints the load average around it,
-`--runs K` repeats every case and marks the quietest run.
+latency p99 / floor p99. Beside it, once per benchmark, the process floor: the same one-way
+hop between two client processes through the router (12 kB at 100 Hz, so each message wakes
+sleeping processes as in the demo), which every bus hop of the demo pays. The machine is
+shared: each run prints the load average around it, `--runs K` repeats every case and marks the
+quietest run.
 
 Issue 10's targets (case 20@30/100): loop rate >= 29.5 Hz, latency p50 <= 3 ms, p99 <= 10 x the
 floor's p99.
@@ -137,6 +140,77 @@ def router_floor(samples: int = 2000) -> tuple[float, float]:
     ):
         ping, pong = keys.setpoints("bench"), keys.telemetry("bench", "d1")
         return _ping_pong(a, b, ping, pong, samples)
+
+
+FLOOR_HZ = 100.0  # the process floor's pace: each message finds the processes asleep
+FLOOR_BYTES = 12_000  # about a SensingFrame of 20 drones and 10 targets
+
+
+def process_floor(samples: int = 1000) -> tuple[float, float]:
+    """One way (ms, median and p99) between two client *processes* through the ACL router held
+    by this one, as the demo's processes talk through the launcher's: a publisher (the
+    executive's identity) and a subscriber (the driver's), FLOOR_BYTES at FLOOR_HZ, stamped
+    with the wall clock (one host). Every bus hop of the demo pays at least this."""
+    port = free_port()
+    ids = fresh_identities(["executive", "driver"])
+    acl = access_control({role: [i.user] for role, i in ids.items()}, "bench")
+    ep = f"tcp/127.0.0.1:{port}"
+
+    def child(role: str, user_role: str) -> subprocess.Popen:
+        env = {
+            **os.environ,
+            "FLOOR_ENDPOINT": ep,
+            "FLOOR_USER": ids[user_role].user,
+            "FLOOR_PASSWORD": ids[user_role].password,
+            "FLOOR_SAMPLES": str(samples),
+        }
+        return subprocess.Popen(
+            [sys.executable, __file__, "--floor-child", role], env=env, stdout=subprocess.PIPE
+        )
+
+    with (
+        private_credentials_file({i.user: i.password for i in ids.values()}) as creds,
+        open_router([ep], credentials_file=creds, acl=acl),
+    ):
+        sub = child("sub", "driver")
+        pub = child("pub", "executive")
+        out, _ = sub.communicate(timeout=60 + samples / FLOOR_HZ)
+        pub.wait(timeout=10)
+    one_way = np.array(json.loads(out)) * 1e3
+    return float(np.median(one_way)), float(np.percentile(one_way, 99))
+
+
+def _floor_child(role: str) -> None:
+    """The publisher or the subscriber of `process_floor` (identity from the environment)."""
+    cfg = bus.BusConfig.client(
+        [os.environ["FLOOR_ENDPOINT"]],
+        user=os.environ["FLOOR_USER"],
+        password=os.environ["FLOOR_PASSWORD"],
+    )
+    n, key = int(os.environ["FLOOR_SAMPLES"]), keys.setpoints("bench")
+    with bus.open_session(cfg) as s:
+        if role == "sub":
+            got: list[float] = []
+            done = threading.Event()
+
+            def on_sample(sample) -> None:
+                got.append(time.time() - float(bytes(sample.payload)[:24]))
+                if len(got) >= n + 50:
+                    done.set()
+
+            sub = s.declare_subscriber(key, on_sample)
+            done.wait(60 + n / FLOOR_HZ)
+            sub.undeclare()
+            print(json.dumps(got[50:]))  # the first 50 warm the route up
+            return
+        pub = s.declare_publisher(key, express=True)
+        deadline = time.monotonic() + 10
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.05)
+        pad = b" " * FLOOR_BYTES
+        for _ in range(n + 200):  # more than the subscriber needs: a few may be lost
+            pub.put(repr(time.time()).encode().ljust(24) + pad)
+            time.sleep(1.0 / FLOOR_HZ)
 
 
 def _ping_pong(a, b, ping_key: str, pong_key: str, samples: int) -> tuple[float, float]:
@@ -296,6 +370,9 @@ def verdict(run: dict) -> str:
 
 
 def main() -> None:
+    if len(sys.argv) == 3 and sys.argv[1] == "--floor-child":
+        _floor_child(sys.argv[2])
+        return
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=20.0, help="encirclement seconds per run")
     ap.add_argument("--cases", default=DEFAULT_CASES, help="N@EXEC_HZ/MOCAP_HZ, comma separated")
@@ -312,6 +389,12 @@ def main() -> None:
         f"{'case':>10} {'load':>5} {'loop Hz':>8} {'per p99':>8} {'lat p50':>8} {'lat p99':>8} "
         f"{'floor50':>8} {'floor99':>8} {'ratio':>6} {'samples':>8}  hops p50/p99 ms: "
         + " ".join(HOPS)
+    )
+    p50, p99 = process_floor()
+    print(
+        f"process floor (one way, publisher and subscriber processes through this process's "
+        f"router, {FLOOR_BYTES // 1000} kB at {FLOOR_HZ:g} Hz): p50 {p50:.3f} ms, p99 "
+        f"{p99:.3f} ms; the demo's path has 3 such hops (source, bus_in, bus_out)"
     )
     print(head)
     for case in (Case.parse(c) for c in args.cases.split(",")):
