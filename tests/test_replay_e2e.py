@@ -201,7 +201,9 @@ def test_replay_in_the_browser_plays_pauses_seeks_and_speeds_up(recorded):
             time.sleep(2.0)
             d, pd = _timeline(page), ub.node_position(page, "/drones/tello1")
             assert c["position"] == d["position"] and math.dist(pc, pd) < 1e-6, (c, d, pc, pd)
-            assert "SILENT" not in page.inner_text("body")
+            body = page.inner_text("body")
+            assert "SILENT" not in body
+            assert "executive recorded" in body and "DOWN" not in body  # not a dead executive
 
             # Seek (paused), back to the encirclement's start: the recorded picture of then.
             target = round(enc0 - first + 0.5, 1)

@@ -403,6 +403,18 @@ def test_panels_escape_bus_text():
     assert "<b>" not in panels.ack_html("land_all", False, "<b>x</b>").split("failed")[1]
 
 
+def test_replay_shows_the_executive_as_recorded_not_down():
+    from groundstation.scenario import load_scenario
+
+    mission = model.MissionInfo.from_scenario(load_scenario("paper-experiment", []))
+    st = model.LiveState(clock=lambda: 5.0)
+    st.on_alive("gs/x/alive/executive", False)  # a replay's bus has no live executive
+    live = panels.mission_html(st.snapshot(), mission, None, False)
+    replayed = panels.mission_html(st.snapshot(), mission, None, False, replay=True)
+    assert "DOWN" in live and "gs-flag-bad" in live
+    assert "DOWN" not in replayed and "executive <span class=\"\">recorded</span>" in replayed
+
+
 def test_history_and_health():
     h = model.History(("t1",), maxlen=3)
     est = m.TargetEstimate(target="t1", x=0, y=0, vx=0, vy=0, cov=[0.0] * 16)

@@ -440,8 +440,10 @@ class UiApp:
 
     def _update_panels(self, snap: Any) -> None:
         mission = self.mission
+        replay = self.timeline is not None and self.timeline.built
         self._set_html(
-            "mission", panels.mission_html(snap, mission, self.render_hz, self.cfg.viewer_only)
+            "mission",
+            panels.mission_html(snap, mission, self.render_hz, self.cfg.viewer_only, replay),
         )
         self._set_html("assignment", panels.assignment_html(snap, mission))
         assert self.scene is not None

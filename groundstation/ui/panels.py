@@ -64,9 +64,14 @@ def _fmt(value: float | None, spec: str = ".1f", unit: str = "") -> str:
 
 
 def mission_html(
-    snap: Snapshot, mission: MissionInfo, render_hz: float | None, viewer_only: bool
+    snap: Snapshot,
+    mission: MissionInfo,
+    render_hz: float | None,
+    viewer_only: bool,
+    replay: bool = False,
 ) -> str:
-    """Phase, elapsed time, CBAA rounds, loop rate, latency and the bus health line."""
+    """Phase, elapsed time, CBAA rounds, loop rate, latency and the bus health line. On a
+    replay's bus the executive is the recording's: "recorded", never "DOWN"."""
     st = snap.exec_state
     age = snap.exec_age()
     rows: list[str] = []
@@ -91,8 +96,8 @@ def mission_html(
             f"<b>Latency:</b> p50 {_fmt(st.latency_ms_p50, '.0f', ' ms')}, "
             f"p99 {_fmt(st.latency_ms_p99, '.0f', ' ms')}</div>"
         )
-    alive = {True: "up", False: "DOWN", None: "?"}[snap.executive_alive]
-    alive_cls = "gs-flag-bad" if snap.executive_alive is False else ""
+    alive = "recorded" if replay else {True: "up", False: "DOWN", None: "?"}[snap.executive_alive]
+    alive_cls = "gs-flag-bad" if snap.executive_alive is False and not replay else ""
     rx = snap.counts
     bus = (
         f"<div style='color:#666;font-size:11px'>fleet <b>{esc(mission.fleet)}</b> · executive "
