@@ -412,7 +412,7 @@ def test_replay_shows_the_executive_as_recorded_not_down():
     live = panels.mission_html(st.snapshot(), mission, None, False)
     replayed = panels.mission_html(st.snapshot(), mission, None, False, replay=True)
     assert "DOWN" in live and "gs-flag-bad" in live
-    assert "DOWN" not in replayed and "executive <span class=\"\">recorded</span>" in replayed
+    assert "DOWN" not in replayed and 'executive <span class="">recorded</span>' in replayed
 
 
 def test_history_and_health():
