@@ -220,6 +220,10 @@ class SafetySpec(_Strict):
     fence_margin_m: NonNegative = 0.3
     preflight_max_rtt_ms: Positive = 500.0
     preflight_min_mocap_hz: Positive = 20.0
+    # The driver turns world velocities into sticks by the yaw the Tello reports, which counts
+    # from its power-on heading, taken to be world +y: more than this between that yaw and the
+    # mocap's heading is a no-go (a drone powered on facing elsewhere would fly rotated).
+    preflight_max_heading_error_deg: Annotated[float, msgspec.Meta(ge=0, le=180)] = 15.0
 
 
 class Scenario(_Strict, kw_only=True):

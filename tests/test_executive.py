@@ -4,6 +4,8 @@ Operator commands and phase rules, the failsafe ladder, and a whole automatic mi
 synthetic inputs, which must give the same outputs when run twice (what a re-run relies on).
 """
 
+import math
+
 import msgspec
 import numpy as np
 import pytest
@@ -42,6 +44,30 @@ def test_preflight_no_go_refuses_takeoff_and_says_why():
     assert "tello1 mocap 0 Hz < 20 Hz" in core.preflight_failures
 
 
+NORTH = m.Quaternion(w=math.cos(math.pi / 4), x=0.0, y=0.0, z=math.sin(math.pi / 4))  # x: +y
+EAST = m.Quaternion(w=1.0, x=0.0, y=0.0, z=0.0)  # body x along world +x
+
+
+def test_preflight_refuses_a_drone_whose_tello_yaw_disagrees_with_the_mocap_heading():
+    """Every drone reports yaw 0 (its power-on heading, taken to be +y): one that the mocap sees
+    facing +x was powered on turned by 90 deg and would fly every command rotated."""
+
+    def facing(east: set[str]):
+        def events(world, _now):
+            world.facing = {d: EAST if d in east else NORTH for d in world.pos}
+
+        return events
+
+    core, outputs = fly(2.0, events=facing(set()))
+    assert "takeoff" in [o.state.phase for o in outputs] and core.preflight_failures == []
+    core, outputs = fly(2.0, events=facing({"tello2"}))
+    assert "takeoff" not in [o.state.phase for o in outputs]
+    assert len(core.preflight_failures) == 1, core.preflight_failures
+    assert core.preflight_failures[0].startswith(
+        "tello2 yaw 0 deg, mocap 90: power it on facing +y"
+    )
+
+
 def test_emergency_stop_is_latched_until_reset_and_re_sent_until_acknowledged():
     core = ExecutiveCore(MISSION, auto=False, seed=0)
     assert op(core, "emergency_stop")[0] and core.phase == "failsafe"
@@ -74,6 +100,7 @@ class World:
         self.sensed: dict[str, bool] = dict.fromkeys(self.pos, True)  # in the mocap frames
         self.incident: dict[str, m.Incident | None] = dict.fromkeys(self.pos)
         self.guardian = "ok"
+        self.facing: dict[str, m.Quaternion] = {}  # drones whose mocap pose has an orientation
         self.seq = 0
         self.sent: dict[str, list] = {"frame": [], "telemetry": []}  # as a recorder keeps them
 
@@ -111,6 +138,17 @@ class World:
         poses = [
             m.SensedPose(body=b, position=m.Vec3(x=s[0], y=s[1], z=0.0), source_stamp=wall)
             for b, s in self.targets.items()
+        ]
+        bodies = {d.id: d.body_name for d in MISSION.drones}
+        poses += [
+            m.SensedPose(
+                body=bodies[d],
+                position=m.Vec3(x=p[0], y=p[1], z=p[2]),
+                orientation=q,
+                source_stamp=wall,
+            )
+            for d, q in self.facing.items()
+            for p in [self.pos[d]]
         ]
         frame = m.SensingFrame(
             frame=self.seq, source_stamp=wall, received_s=wall + 0.0005, poses=poses, drones=drones

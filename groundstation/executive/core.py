@@ -21,6 +21,7 @@ work in every phase.
 from __future__ import annotations
 
 import collections
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -163,7 +164,7 @@ class ExecutiveCore:
         for pose in frame.poses:
             if pose.body in self.target_bodies and not pose.occluded:
                 self.inputs.target_truth[pose.body] = (now, _FromFrame(pose, *header))
-            elif self.face_targets and pose.body in self.drone_bodies and not pose.occluded:
+            elif pose.body in self.drone_bodies and not pose.occluded:
                 q = pose.orientation
                 if q is not None:
                     self.heading[self.drone_bodies[pose.body]] = heading_of_quaternion(
@@ -518,6 +519,15 @@ class ExecutiveCore:
                     )
                 if tm.rtt_ms is not None and tm.rtt_ms > sf.preflight_max_rtt_ms:
                     failed.append(f"{d} command round trip {tm.rtt_ms:.0f} ms")
+                if np.isfinite(self.heading[i]):
+                    # Tello yaw: clockwise from world +y; the mocap's ENU heading: from +x, CCW
+                    seen = 90.0 - math.degrees(self.heading[i])
+                    off = (tm.yaw_deg - seen + 180.0) % 360.0 - 180.0
+                    if abs(off) > sf.preflight_max_heading_error_deg:
+                        failed.append(
+                            f"{d} yaw {tm.yaw_deg:.0f} deg, mocap {seen % 360.0:.0f}: power it "
+                            "on facing +y (or fix the mocap body's x axis)"
+                        )
             recent = [t for t in self.scan_times[d] if now - t <= 1.0]
             if not fresh[i] or len(recent) < sf.preflight_min_mocap_hz:
                 failed.append(f"{d} mocap {len(recent)} Hz < {sf.preflight_min_mocap_hz:g} Hz")
