@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.tello.sdk import TOF_OUT_OF_RANGE_CM
+from groundstation.algorithms.heading import wrap_deg
 
 G = 9.80665
 
@@ -70,10 +71,6 @@ class TelloModelParams:
     baro_offset_m: float = 50.0  # barometric altitude of the floor
     tof_offset_cm: int = 10  # the ToF sensor reads ~10 cm on the floor
     tof_max_m: float = 8.0  # beyond this the drone reports 6553
-
-
-def _wrap_deg(a: float) -> float:
-    return (a + 180.0) % 360.0 - 180.0
 
 
 def _clamp(x: float, limit: float) -> float:
@@ -209,7 +206,7 @@ class TelloModel:
                 raise ValueError("velocity must be finite")
             self._v = v
         if yaw_deg is not None:
-            self._yaw = _wrap_deg(float(yaw_deg))
+            self._yaw = wrap_deg(float(yaw_deg))
 
     def set_battery(self, pct: float) -> None:
         """Fault injection: set the battery level (%)."""
@@ -361,7 +358,7 @@ class TelloModel:
                 v_cmd, rate = self._rc_velocity()
                 self._lag(v_cmd, until - t)
                 if rate != 0.0:
-                    self._yaw = _wrap_deg(self._yaw + rate * (until - t))
+                    self._yaw = wrap_deg(self._yaw + rate * (until - t))
                 t = until
                 if t >= end - 1e-12:
                     break

@@ -435,6 +435,16 @@ def test_to_stick_and_reply_fits() -> None:
     assert reply_fits("land", "error Not joystick") and reply_fits("temp?", "83~86C")
 
 
+def test_state_yaw_in_the_world_frame_of_the_telemetry() -> None:
+    """Tello yaw: clockwise from the power-on heading (taken as +y); DroneTelemetry's: counter-
+    clockwise from +x. A drone facing +y, east, west and south."""
+    sdk = b"pitch:0;roll:0;yaw:%d;vgx:0;vgy:0;vgz:0;templ:60;temph:62;tof:10;h:0;bat:90;"
+    tail = b"baro:1.5;time:0;agx:0.00;agy:0.00;agz:-1000.00;\r\n"
+    for tello_yaw, world in ((0, 90.0), (90, 0.0), (-90, -180.0), (180, -90.0)):
+        st_ = parse_state_packet(sdk % tello_yaw + tail, 0.0)
+        assert st_ is not None and st_.yaw_world_deg == world, (tello_yaw, st_)
+
+
 def test_parse_state_packet_valid_and_invalid() -> None:
     m = TelloModel()
     m.set_battery(42)

@@ -454,7 +454,7 @@ class TelloDriverNode:
                     drone=drone,
                     velocity=m.Vec3(x=vx, y=vy, z=vz),
                     height_m=st.height_m,
-                    yaw_deg=st.yaw_deg,
+                    yaw_deg=st.yaw_world_deg,
                     battery_pct=round(min(max(st.battery_pct, 0), 100)),
                     temp_low_c=st.temp_low_c,
                     temp_high_c=st.temp_high_c,

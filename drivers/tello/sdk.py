@@ -15,6 +15,8 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+from groundstation.algorithms.heading import wrap_deg
+
 MILLI_G_TO_MPS2 = 9.80665e-3
 TOF_OUT_OF_RANGE_CM = 6553  # tof beyond the sensor's range
 OK = "ok"
@@ -202,6 +204,11 @@ class TelloState:
     def velocity_world_mps(self) -> tuple[float, float, float]:
         """(east, north, up) m/s, assuming the power-on heading was world +y."""
         return (self.vgy_mps, self.vgx_mps, -self.vgz_mps)
+
+    @property
+    def yaw_world_deg(self) -> float:
+        """World yaw (deg, counter-clockwise from +x), assuming the power-on heading was +y."""
+        return wrap_deg(90.0 - self.yaw_deg)
 
     @property
     def temp_c(self) -> float:

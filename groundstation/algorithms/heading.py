@@ -9,6 +9,11 @@ from __future__ import annotations
 import numpy as np
 
 
+def wrap_deg(a: float) -> float:
+    """An angle in degrees, brought within [-180, 180)."""
+    return (a + 180.0) % 360.0 - 180.0
+
+
 def heading_of_quaternion(w: float, x: float, y: float, z: float) -> float:
     """ENU heading (rad) of a body's forward (+x) axis, from its world <- body quaternion."""
     return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))

@@ -32,13 +32,18 @@ import numpy as np
 from groundstation import messages as m
 from groundstation.algorithms.cbaa import NO_TARGET
 from groundstation.algorithms.dtse import RangeFrame
-from groundstation.algorithms.heading import face_target_yaw_rate, heading_of_quaternion
+from groundstation.algorithms.heading import (
+    face_target_yaw_rate,
+    heading_of_quaternion,
+    wrap_deg,
+)
 from groundstation.clearance import Clearance
 from groundstation.executive.failsafes import check_drones, still_down
 from groundstation.executive.metrics import RunRecord
 from groundstation.pipeline import build_pipeline
 from groundstation.scenario import Scenario
 
+BEFORE_TAKEOFF = ("idle", "connect", "preflight")  # frames then keep headings for preflight
 RESEND_S = 1.0  # failsafe land / emergency re-sent this often until acknowledged
 GUARDIAN_DOWN = ("gone", "stuck")  # the driver's last resort is not there
 TRUTH_WINDOW_S = 0.5  # a target pose older than this is not the truth any more
@@ -103,7 +108,8 @@ class ExecutiveCore:
         self.target_bodies = {t.body_name: j for j, t in enumerate(mission.targets)}
         self.drone_bodies = {d.body_name: i for i, d in enumerate(mission.drones)}
         self.face_targets = mission.sensing.source == "camera"
-        self.heading = np.full(len(mission.drones), np.nan)  # ENU rad, from the mocap
+        # ENU rad, from the mocap: every frame with camera ranging, else until takeoff (preflight)
+        self.heading = np.full(len(mission.drones), np.nan)
         self.target_start = np.array([t.position for t in mission.targets], float)
         self.bearing = np.full((len(mission.drones), len(mission.targets)), np.nan)  # camera, rad
         # camera: where each drone last saw each target (world xy from range, bearing and the
@@ -161,10 +167,12 @@ class ExecutiveCore:
             self.inputs.scans[sensed.drone] = (now, _FromFrame(sensed, *header))
             if sensed.drone in self.scan_times:
                 self.scan_times[sensed.drone].append(now)
+        # the drones' headings: camera ranging turns by them, preflight checks them
+        wants_heading = self.face_targets or self.phase in BEFORE_TAKEOFF
         for pose in frame.poses:
             if pose.body in self.target_bodies and not pose.occluded:
                 self.inputs.target_truth[pose.body] = (now, _FromFrame(pose, *header))
-            elif pose.body in self.drone_bodies and not pose.occluded:
+            elif pose.body in self.drone_bodies and not pose.occluded and wants_heading:
                 q = pose.orientation
                 if q is not None:
                     self.heading[self.drone_bodies[pose.body]] = heading_of_quaternion(
@@ -519,15 +527,15 @@ class ExecutiveCore:
                     )
                 if tm.rtt_ms is not None and tm.rtt_ms > sf.preflight_max_rtt_ms:
                     failed.append(f"{d} command round trip {tm.rtt_ms:.0f} ms")
-                if np.isfinite(self.heading[i]):
-                    # Tello yaw: clockwise from world +y; the mocap's ENU heading: from +x, CCW
-                    seen = 90.0 - math.degrees(self.heading[i])
-                    off = (tm.yaw_deg - seen + 180.0) % 360.0 - 180.0
-                    if abs(off) > sf.preflight_max_heading_error_deg:
-                        failed.append(
-                            f"{d} yaw {tm.yaw_deg:.0f} deg, mocap {seen % 360.0:.0f}: power it "
-                            "on facing +y (or fix the mocap body's x axis)"
-                        )
+                seen = math.degrees(self.heading[i])  # both counter-clockwise from +x
+                if (
+                    np.isfinite(seen)
+                    and abs(wrap_deg(tm.yaw_deg - seen)) > sf.preflight_max_heading_error_deg
+                ):
+                    failed.append(
+                        f"{d} yaw {tm.yaw_deg:.0f} deg, mocap {seen:.0f}: power it on facing +y "
+                        "(or fix the mocap body's x axis)"
+                    )
             recent = [t for t in self.scan_times[d] if now - t <= 1.0]
             if not fresh[i] or len(recent) < sf.preflight_min_mocap_hz:
                 failed.append(f"{d} mocap {len(recent)} Hz < {sf.preflight_min_mocap_hz:g} Hz")
