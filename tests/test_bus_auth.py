@@ -84,15 +84,19 @@ def test_no_one_joins_without_a_valid_identity(hub):
 def test_each_role_puts_only_its_own_topics(hub):
     _, sessions = hub
     got: set[tuple[str, str]] = set()
+    done: set[str] = set()  # roles whose end marker arrived
     lock = threading.Lock()
     last = threading.Event()
     names = {v: k for k, v in PUT_KEYS.items()}
+    senders = {role for role, allowed in MAY_PUT.items() if allowed}
 
     def on_sample(sample: zenoh.Sample) -> None:
         who = sample.payload.to_bytes().decode()
         with lock:
-            if who == "last":
-                last.set()
+            if who.startswith("last:"):
+                done.add(who.removeprefix("last:"))
+                if done >= senders:
+                    last.set()
             else:
                 got.add((who, names[str(sample.key_expr)]))
 
@@ -105,10 +109,11 @@ def test_each_role_puts_only_its_own_topics(hub):
     for role, s in sessions.items():
         for key in PUT_KEYS.values():
             s.put(key, role.encode())
-        # A round trip on this link: the router has handled (dropped or forwarded) its puts.
-        bus.alive_now(s, keys.all_alive(FLEET))
-    probe.put(b"last")  # forwarded after everything above, on the same link to the watcher
-    assert last.wait(WAIT)
+        if role in senders:  # after its puts on the same link: it arrives after those allowed
+            s.put(PUT_KEYS[min(MAY_PUT[role])], f"last:{role}".encode())
+    # Each sender's own end marker: one marker from the executive, after a round trip on each
+    # link, let the replay's puts arrive after it (2 of 20 runs).
+    assert last.wait(WAIT), (senders - done, got)
     watcher.undeclare()
     expected = {(role, name) for role, allowed in MAY_PUT.items() for name in allowed}
     # The watching recorder session (which may put nothing) hears its own puts locally (no hub
