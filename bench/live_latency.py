@@ -10,9 +10,11 @@ before each demo, in the same run, the raw Zenoh floor: publish -> subscriber ca
 back between two loopback peer sessions (half the round trip is the one-way floor); the ratio is
 latency p99 / floor p99. Beside it, once per benchmark, the process floor: the same one-way
 hop between two client processes through the router (12 kB at 100 Hz, so each message wakes
-sleeping processes as in the demo), which every bus hop of the demo pays. The machine is
-shared: each run prints the load average around it, `--runs K` repeats every case and marks the
-quietest run.
+sleeping processes as in the demo), which every bus hop of the demo pays, and the path floor:
+the demo's three hops in a row (sim -> adapter -> executive -> driver processes with their
+identities, keys and message sizes) with no work on them, below which the demo cannot go. The
+machine is shared: each run prints the load average around it, `--runs K` repeats every case and
+marks the quietest run.
 
 Issue 10's targets (case 20@30/100): loop rate >= 29.5 Hz, latency p50 <= 3 ms, p99 <= 10 x the
 floor's p99.
@@ -31,6 +33,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -142,8 +145,16 @@ def router_floor(samples: int = 2000) -> tuple[float, float]:
         return _ping_pong(a, b, ping, pong, samples)
 
 
-FLOOR_HZ = 100.0  # the process floor's pace: each message finds the processes asleep
+FLOOR_HZ = 100.0  # the process floors' pace: each message finds the processes asleep
 FLOOR_BYTES = 12_000  # about a SensingFrame of 20 drones and 10 targets
+# The demo's bus path at 20 drones / 10 targets: who sends what to whom, and how big (bytes,
+# from a recording of case 20@30/100): sim mocap frame, sensing frame, setpoints.
+PATH_HOPS: tuple[tuple[str, str, int], ...] = (
+    ("sim", "sim_mocap", 4_900),
+    ("mocap", "sensing", 11_600),
+    ("executive", "setpoints", 2_900),
+)
+PATH_SINK = "driver"
 
 
 def process_floor(samples: int = 1000) -> tuple[float, float]:
@@ -151,64 +162,97 @@ def process_floor(samples: int = 1000) -> tuple[float, float]:
     by this one, as the demo's processes talk through the launcher's: a publisher (the
     executive's identity) and a subscriber (the driver's), FLOOR_BYTES at FLOOR_HZ, stamped
     with the wall clock (one host). Every bus hop of the demo pays at least this."""
+    return process_chain([("executive", "setpoints", FLOOR_BYTES)], "driver", samples)
+
+
+def path_floor(samples: int = 1000) -> tuple[float, float]:
+    """The demo's whole bus path with no work done on it (ms, median and p99): sim -> range
+    adapter -> executive -> driver, each a process with its role's identity, keys and message
+    size, each relay republishing what it got at once. The demo's latency cannot be lower."""
+    return process_chain(PATH_HOPS, PATH_SINK, samples)
+
+
+def process_chain(hops: Sequence[tuple[str, str, int]], sink: str, samples: int):
+    """Stamp -> arrival (ms, median and p99) along processes that each publish on a hop's key
+    as its role; the first at FLOOR_HZ, every next one as soon as the previous hop reaches it."""
     port = free_port()
-    ids = fresh_identities(["executive", "driver"])
+    roles = sorted({role for role, _, _ in hops} | {sink})
+    ids = fresh_identities(roles)
     acl = access_control({role: [i.user] for role, i in ids.items()}, "bench")
     ep = f"tcp/127.0.0.1:{port}"
+    key = {"sim_mocap": keys.sim_mocap, "sensing": keys.sensing, "setpoints": keys.setpoints}
 
-    def child(role: str, user_role: str) -> subprocess.Popen:
+    def child(user_role: str, listen: str, send: str, size: int) -> subprocess.Popen:
         env = {
             **os.environ,
             "FLOOR_ENDPOINT": ep,
             "FLOOR_USER": ids[user_role].user,
             "FLOOR_PASSWORD": ids[user_role].password,
             "FLOOR_SAMPLES": str(samples),
+            "FLOOR_LISTEN": listen,
+            "FLOOR_SEND": send,
+            "FLOOR_BYTES": str(size),
         }
         return subprocess.Popen(
-            [sys.executable, __file__, "--floor-child", role], env=env, stdout=subprocess.PIPE
+            [sys.executable, __file__, "--floor-child"], env=env, stdout=subprocess.PIPE
         )
 
+    keyed = [(role, key[k]("bench"), size) for role, k, size in hops]
     with (
         private_credentials_file({i.user: i.password for i in ids.values()}) as creds,
         open_router([ep], credentials_file=creds, acl=acl),
     ):
-        sub = child("sub", "driver")
-        pub = child("pub", "executive")
-        out, _ = sub.communicate(timeout=60 + samples / FLOOR_HZ)
-        pub.wait(timeout=10)
+        procs = [child(sink, keyed[-1][1], "", 0)]  # the sink first, then upstream
+        for k in range(len(keyed) - 1, 0, -1):
+            role, send, size = keyed[k]
+            procs.append(child(role, keyed[k - 1][1], send, size))
+        procs.append(child(keyed[0][0], "", keyed[0][1], keyed[0][2]))
+        try:
+            out, _ = procs[0].communicate(timeout=60 + samples / FLOOR_HZ)
+        finally:
+            for p in procs[1:]:
+                p.terminate()
+                p.wait(timeout=10)
     one_way = np.array(json.loads(out)) * 1e3
     return float(np.median(one_way)), float(np.percentile(one_way, 99))
 
 
-def _floor_child(role: str) -> None:
-    """The publisher or the subscriber of `process_floor` (identity from the environment)."""
+def _floor_child() -> None:
+    """One process of `process_chain` (identity and keys from the environment): the source
+    (nothing to listen to), a relay, or the sink (nothing to send), which prints what it got."""
+    env = os.environ
     cfg = bus.BusConfig.client(
-        [os.environ["FLOOR_ENDPOINT"]],
-        user=os.environ["FLOOR_USER"],
-        password=os.environ["FLOOR_PASSWORD"],
+        [env["FLOOR_ENDPOINT"]], user=env["FLOOR_USER"], password=env["FLOOR_PASSWORD"]
     )
-    n, key = int(os.environ["FLOOR_SAMPLES"]), keys.setpoints("bench")
+    n, listen, send = int(env["FLOOR_SAMPLES"]), env["FLOOR_LISTEN"], env["FLOOR_SEND"]
+    pad = b" " * max(0, int(env["FLOOR_BYTES"]) - 24)
     with bus.open_session(cfg) as s:
-        if role == "sub":
+        pub = s.declare_publisher(send, express=True) if send else None
+        if listen:
             got: list[float] = []
             done = threading.Event()
 
             def on_sample(sample) -> None:
-                got.append(time.time() - float(bytes(sample.payload)[:24]))
+                stamp = bytes(sample.payload)[:24]
+                if pub is not None:
+                    pub.put(stamp + pad)
+                    return
+                got.append(time.time() - float(stamp))
                 if len(got) >= n + 50:
                     done.set()
 
-            sub = s.declare_subscriber(key, on_sample)
+            sub = s.declare_subscriber(listen, on_sample)
+            if pub is not None:  # a relay: until it is terminated
+                threading.Event().wait()
             done.wait(60 + n / FLOOR_HZ)
             sub.undeclare()
             print(json.dumps(got[50:]))  # the first 50 warm the route up
             return
-        pub = s.declare_publisher(key, express=True)
+        assert pub is not None
         deadline = time.monotonic() + 10
         while not pub.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.05)
-        pad = b" " * FLOOR_BYTES
-        for _ in range(n + 200):  # more than the subscriber needs: a few may be lost
+        for _ in range(n + 200):  # more than the sink needs: a few may be lost
             pub.put(repr(time.time()).encode().ljust(24) + pad)
             time.sleep(1.0 / FLOOR_HZ)
 
@@ -370,8 +414,8 @@ def verdict(run: dict) -> str:
 
 
 def main() -> None:
-    if len(sys.argv) == 3 and sys.argv[1] == "--floor-child":
-        _floor_child(sys.argv[2])
+    if len(sys.argv) == 2 and sys.argv[1] == "--floor-child":
+        _floor_child()
         return
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=20.0, help="encirclement seconds per run")
@@ -395,6 +439,12 @@ def main() -> None:
         f"process floor (one way, publisher and subscriber processes through this process's "
         f"router, {FLOOR_BYTES // 1000} kB at {FLOOR_HZ:g} Hz): p50 {p50:.3f} ms, p99 "
         f"{p99:.3f} ms; the demo's path has 3 such hops (source, bus_in, bus_out)"
+    )
+    p50, p99 = path_floor()
+    print(
+        f"path floor (the demo's 3 bus hops with no work on them: sim -> adapter -> executive "
+        f"-> driver processes, their identities, keys and message sizes, {FLOOR_HZ:g} Hz): "
+        f"p50 {p50:.3f} ms, p99 {p99:.3f} ms"
     )
     print(head)
     for case in (Case.parse(c) for c in args.cases.split(",")):
