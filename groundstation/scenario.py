@@ -156,6 +156,10 @@ class SimulationSpec(_Strict):
     vehicle_lag_s: Positive | None = None
     vehicle_dead_time_s: NonNegative | None = None  # fake Tellos only, from the rc's arrival
     vehicle_gain: Positive | None = None  # fake Tellos only
+    # Fake Tellos only: each drone's world heading at power-on (deg, counter-clockwise from +x;
+    # mission order, drones past the list's end 90, facing +y). A Tello reports yaw and velocity
+    # from that heading; the driver aligns them with the mocap's.
+    power_on_heading_deg: list[Annotated[float, msgspec.Meta(ge=-360, le=360)]] = []
 
 
 class MissionSpec(_Strict):
@@ -220,9 +224,9 @@ class SafetySpec(_Strict):
     fence_margin_m: NonNegative = 0.3
     preflight_max_rtt_ms: Positive = 500.0
     preflight_min_mocap_hz: Positive = 20.0
-    # The driver turns world velocities into sticks by the yaw the Tello reports, which counts
-    # from its power-on heading, taken to be world +y: more than this between that yaw and the
-    # mocap's heading is a no-go (a drone powered on facing elsewhere would fly rotated).
+    # The Tello's yaw counts from its power-on heading; the driver measures that heading against
+    # the mocap's and reports yaw in the world frame. More than this between the reported yaw and
+    # the mocap's heading is a no-go (the driver could not align it: it would fly rotated).
     preflight_max_heading_error_deg: Annotated[float, msgspec.Meta(ge=0, le=180)] = 15.0
 
 
@@ -309,6 +313,11 @@ class Scenario(_Strict, kw_only=True):
         gain = sim.vehicle_gain if sim.vehicle_gain is not None else v.gain
         return lag, dead, gain
 
+    def power_on_headings_deg(self) -> list[float]:
+        """Each simulated drone's world heading at power-on (deg, counter-clockwise from +x)."""
+        given = self.simulation.power_on_heading_deg
+        return [float(given[i]) if i < len(given) else 90.0 for i in range(len(self.drones))]
+
     def vehicle_response(self) -> tuple[float, float, float] | None:
         """(lag_s, dead_time_s, gain) the controller compensates, or None (it does not)."""
         v = self.vehicle
@@ -381,6 +390,11 @@ def _check_consistency(sc: Scenario) -> None:
     tags = [t.marker.id for t in sc.targets if t.marker]
     if len(set(tags)) != len(tags):
         raise ConfigError("targets.marker.id", "two targets carry the same tag id")
+    if len(sc.simulation.power_on_heading_deg) > len(sc.drones):
+        raise ConfigError(
+            "simulation.power_on_heading_deg",
+            f"{len(sc.simulation.power_on_heading_deg)} headings for {len(sc.drones)} drones",
+        )
     s = sc.safety
     if not s.land_battery_pct <= s.warn_battery_pct <= s.min_takeoff_battery_pct:
         raise ConfigError("safety.land_battery_pct", "need land <= warn <= min_takeoff battery")

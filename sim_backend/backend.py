@@ -171,6 +171,8 @@ class SimWorld:
             len(scenario.drones),
             base_ip_last_octet=base_octet,
             start_positions=starts,
+            # the Tello's yaw convention: clockwise from world +y
+            power_on_yaws_deg=[90.0 - h for h in scenario.power_on_headings_deg()],
             state_target=("127.0.0.1", state_port),
             params=self.params,
             seed=seed,

@@ -536,6 +536,7 @@ class FakeTelloFleet:
         *,
         base_ip_last_octet: int = 11,
         start_positions: Sequence[Sequence[float]] | np.ndarray | None = None,
+        power_on_yaws_deg: Sequence[float] | None = None,
         state_target: Address = ("127.0.0.1", 8890),
         params: TelloModelParams | None = None,
         seed: int = 0,
@@ -553,11 +554,16 @@ class FakeTelloFleet:
                 raise ValueError("fleet addresses must stay within 127.0.0.1..254")
             if start_positions is not None and len(start_positions) != n:
                 raise ValueError(f"need {n} start positions, got {len(start_positions)}")
+            if power_on_yaws_deg is not None and len(power_on_yaws_deg) != n:
+                raise ValueError(f"need {n} power-on yaws, got {len(power_on_yaws_deg)}")
             seeds = np.random.SeedSequence(seed).spawn(n)
             try:
                 for i in range(n):
                     pos = (0.0, 0.0, 0.0) if start_positions is None else start_positions[i]
-                    model = TelloModel(params, position=tuple(float(v) for v in pos))
+                    yaw0 = 0.0 if power_on_yaws_deg is None else float(power_on_yaws_deg[i])
+                    model = TelloModel(
+                        params, position=tuple(float(v) for v in pos), power_on_yaw_deg=yaw0
+                    )
                     ip = f"127.0.0.{base_ip_last_octet + i}"
                     fake = FakeTello(
                         model,

@@ -4,8 +4,9 @@ Frames and conventions
 ----------------------
 * World frame: metres, x east, y north, z up; z = 0 is the floor.
 * Yaw `yaw_deg` follows the Tello: degrees, positive *clockwise* seen from above, 0 = body
-  forward along world +y. The drone is assumed to have been powered on facing world +y, so the
-  model's yaw is also what the drone reports. Yaw changes only when the rc `d` stick is non-zero.
+  forward along world +y. Yaw changes only when the rc `d` stick is non-zero. The drone
+  reports yaw from its power-on heading (`power_on_yaw_deg`, the same convention; default 0:
+  powered on facing world +y): `reported_yaw_deg` = yaw_deg - power_on_yaw_deg.
 * rc sticks (`rc a b c d`, integers in -100..100):
   a -> body right (+x world at yaw 0), b -> body forward (+y world at yaw 0), c -> up (+z),
   d -> yaw rate (clockwise positive). Stick -> speed: v = stick / stick_per_mps, saturated at
@@ -15,7 +16,8 @@ Frames and conventions
   in deg, vgx/vgy/vgz in dm/s, templ/temph in degC, tof/h in cm, bat in %, baro in m, time in s
   (motor-on time),
   agx/agy/agz in 0.001 g. vgx/vgy/vgz are in the power-on frame, NED-like: vgx along the
-  power-on forward axis (world +y), vgy along power-on right (world +x), vgz down (-world z).
+  power-on forward axis (world +y at power_on_yaw_deg 0), vgy along power-on right (world +x
+  then), vgz down (-world z).
   agx/agy/agz are the specific force in the yaw-rotated body frame (forward, right, down), so a
   drone at rest reads agz ~ -1000.
 """
@@ -86,12 +88,15 @@ class TelloModel:
         params: TelloModelParams | None = None,
         position: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
         battery_pct: float = 100.0,
+        power_on_yaw_deg: float = 0.0,
     ) -> None:
+        if not math.isfinite(power_on_yaw_deg):
+            raise ValueError(f"power_on_yaw_deg must be finite, got {power_on_yaw_deg}")
         self.params = params or TelloModelParams()
         self._p = np.array(position, dtype=float).reshape(3)
         self._v = np.zeros(3)
         self._a = np.zeros(3)  # last world acceleration, for ag*/pitch/roll
-        self._yaw = 0.0
+        self._yaw = self._yaw0 = wrap_deg(float(power_on_yaw_deg))  # it faces there at power-on
         self._phase = Phase.GROUNDED
         self.takeoffs = 0  # climbs started (a repeated takeoff while up applies nothing)
         self.landings = 0  # descents started, by command or by itself
@@ -123,7 +128,18 @@ class TelloModel:
 
     @property
     def yaw_deg(self) -> float:
+        """Ground-truth heading (deg, clockwise from world +y)."""
         return self._yaw
+
+    @property
+    def power_on_yaw_deg(self) -> float:
+        """The heading it was powered on at (deg, clockwise from world +y): its yaw's zero."""
+        return self._yaw0
+
+    @property
+    def reported_yaw_deg(self) -> float:
+        """The yaw the drone reports (deg, clockwise from its power-on heading)."""
+        return wrap_deg(self._yaw - self._yaw0)
 
     @property
     def phase(self) -> Phase:
@@ -404,6 +420,9 @@ class TelloModel:
     def state_fields(self) -> dict[str, int | float | str]:
         """The SDK 2.0 state packet fields, in SDK order and units (see module docstring)."""
         fwd, right = self._body_axes()
+        psi0 = math.radians(self._yaw0)  # the power-on frame's forward and right axes
+        v_fwd0 = float(self._v[0]) * math.sin(psi0) + float(self._v[1]) * math.cos(psi0)
+        v_right0 = float(self._v[0]) * math.cos(psi0) - float(self._v[1]) * math.sin(psi0)
         f = self._a + np.array([0.0, 0.0, G])  # specific force, world
         f_fwd, f_right, f_up = float(f @ fwd), float(f @ right), float(f[2])
         pitch = -math.degrees(math.atan2(f_fwd, f_up)) if self.flying else 0.0
@@ -418,9 +437,9 @@ class TelloModel:
             "mpry": "0,0,0",
             "pitch": round(pitch),
             "roll": round(roll),
-            "yaw": round(self._yaw),
-            "vgx": round(float(self._v[1]) * 10.0),
-            "vgy": round(float(self._v[0]) * 10.0),
+            "yaw": round(self.reported_yaw_deg),
+            "vgx": round(v_fwd0 * 10.0),
+            "vgy": round(v_right0 * 10.0),
             "vgz": round(-float(self._v[2]) * 10.0),
             "templ": self.templ_c,
             "temph": self.temph_c,

@@ -18,6 +18,7 @@ from groundstation.launcher import free_port
 from tests.helpers.demo_harness import wait_for_identity
 
 DURATION_S = 60
+POWER_ON_HEADINGS = [0, -135, 45]  # deg from +x, tello1..3; tello4 the default +y (90)
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +56,9 @@ def demo_run(tmp_path_factory):
         str(tmp / "run.mcap"),
     ]
     argv += ["--credentials-dir", str(tmp / "credentials")]
+    # As in a lab, the Tellos were powered on facing every way: the driver aligns each one's
+    # yaw with its mocap heading, or the mission flies rotated (and the AS bound fails).
+    argv += ["--set", f"simulation.power_on_heading_deg={POWER_ON_HEADINGS}"]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     # Join the demo's bus as a viewer (the launcher writes that identity), to watch the world.
     viewer = wait_for_identity(tmp / "credentials" / "viewer.env", proc)
@@ -90,6 +94,14 @@ def test_every_drone_took_off_and_landed_in_the_sim(demo_run):
     assert set(seen) == {"tello1", "tello2", "tello3", "tello4"}, out[-2000:]
     for drone, phases in seen.items():
         assert {"taking_off", "flying", "landing", "grounded"} <= phases, (drone, phases)
+
+
+def test_the_driver_aligned_every_tello_powered_on_off_plus_y(demo_run):
+    *_, tmp = demo_run
+    log = (tmp / "logs" / "tello_driver.log").read_text()
+    for drone, heading in zip(("tello1", "tello2", "tello3"), POWER_ON_HEADINGS, strict=True):
+        assert f"{drone}: powered on facing {heading:.0f} deg (mocap)" in log, log[-2000:]
+    assert "tello4: powered on" not in log  # it faced +y
 
 
 def test_cbaa_pairs_two_drones_per_ugv(demo_run):

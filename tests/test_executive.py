@@ -49,8 +49,8 @@ EAST = m.Quaternion(w=1.0, x=0.0, y=0.0, z=0.0)  # body x along world +x
 
 
 def test_preflight_refuses_a_drone_whose_tello_yaw_disagrees_with_the_mocap_heading():
-    """Every drone's yaw says +y (its power-on heading, as the driver takes it): one that the
-    mocap sees facing +x was powered on turned by 90 deg and would fly every command rotated."""
+    """Every drone's telemetry yaw says +y: one that the mocap sees facing +x is one the driver
+    has not aligned with the mocap heading, and it would fly every command rotated."""
 
     def facing(east: set[str]):
         def events(world, _now):
@@ -64,7 +64,7 @@ def test_preflight_refuses_a_drone_whose_tello_yaw_disagrees_with_the_mocap_head
     assert "takeoff" not in [o.state.phase for o in outputs]
     assert len(core.preflight_failures) == 1, core.preflight_failures
     assert core.preflight_failures[0].startswith(
-        "tello2 yaw 90 deg, mocap 0: power it on facing +y"
+        "tello2 yaw 90 deg, mocap 0: the driver has not aligned it"
     )
 
 

@@ -15,8 +15,10 @@ from drivers.tello.node import TelloDriverNode
 from drivers.tello.watchdog import SetpointWatchdog
 from groundstation import bus, keys
 from groundstation import messages as m
+from groundstation.algorithms.heading import wrap_deg
 from groundstation.launcher import free_port
 from groundstation.scenario import Scenario, load_scenario
+from sim_backend.backend import _yaw_quaternion
 from sim_backend.fake_tello import FakeTelloFleet
 from sim_backend.tello_model import Phase
 
@@ -35,13 +37,26 @@ def wait_until(pred, timeout_s: float, poll_s: float = 0.02) -> bool:
 
 @pytest.fixture
 def rig():
+    with driver_rig() as r:
+        yield r
+
+
+@contextlib.contextmanager
+def driver_rig(power_on_yaws_deg=None):
+    """Two fake Tellos (powered on at these Tello yaws, clockwise from +y), their mocap poses
+    on the bus, and a driver node for them."""
     mission = load_scenario("paper-experiment")
     state_port = free_port(2)  # SOCK_DGRAM
     hub = free_port()
     addresses = {d.id: f"127.0.0.{BASE + i}" for i, d in enumerate(mission.drones[:2])}
     stop = threading.Event()
     with (
-        FakeTelloFleet(2, base_ip_last_octet=BASE, state_target=("127.0.0.1", state_port)) as fleet,
+        FakeTelloFleet(
+            2,
+            base_ip_last_octet=BASE,
+            state_target=("127.0.0.1", state_port),
+            power_on_yaws_deg=power_on_yaws_deg,
+        ) as fleet,
         bus.open_session(bus.BusConfig.hub(hub)) as session,
     ):
         phys = threading.Thread(target=fleet.run, args=(stop,), daemon=True)
@@ -70,16 +85,18 @@ def rig():
 
 
 def publish_poses(session, fleet, drones, stop, rate_hz=50.0):
-    """The range adapter: each fake Tello's true position in a SensingFrame (the driver's
-    envelope needs a fresh pose to follow setpoints)."""
+    """The range adapter: each fake Tello's true pose in a SensingFrame (the driver's envelope
+    needs a fresh position to follow setpoints; it aligns the Tello's yaw with the heading)."""
     pub = bus.Publisher(session, keys.sensing(FLEET), m.SensingFrame, src="mocap")
     k = 0
     while not stop.wait(1.0 / rate_hz):
         now = time.time()
         poses = []
         for i, d in enumerate(drones):
-            x, y, z = (float(v) for v in fleet[i].model.position)
-            poses.append(m.SensedPose(body=d, position=m.Vec3(x=x, y=y, z=z)))
+            with fleet[i].locked():
+                x, y, z = (float(v) for v in fleet[i].model.position)
+                q = _yaw_quaternion(fleet[i].model.yaw_deg)
+            poses.append(m.SensedPose(body=d, position=m.Vec3(x=x, y=y, z=z), orientation=q))
         pub.put(m.SensingFrame(frame=k, source_stamp=now, poses=poses))
         k += 1
 
@@ -117,6 +134,29 @@ def test_takeoff_follow_setpoints_and_latency(rig):
     assert 0 <= last.latency_ms_p50 < 60 and last.rc_rate_hz >= 15
     assert last.flying and last.link_state == "ok" and last.battery_pct > 0
     sub.close()
+
+
+def test_a_tello_powered_on_facing_east_flies_north_when_told_north():
+    """Tello yaw and velocities count from the power-on heading. A drone powered on facing
+    east (a Tello yaw of 90 from +y) and told to fly north flies north, not east, and its
+    telemetry says where it faces and where it goes in the world frame."""
+    with driver_rig(power_on_yaws_deg=[90.0, 0.0]) as (fleet, session, _node, drones):
+        d = drones[0]
+        assert command(session, d, "connect").ok and command(session, d, "takeoff").ok
+        pub = bus.Publisher(session, keys.setpoints(FLEET), m.FleetSetpoints, src="test")
+        telemetry: list[m.DroneTelemetry] = []
+        sub = bus.subscribe(session, keys.telemetry(FLEET, d), m.DroneTelemetry, telemetry.append)
+        start = fleet[0].model.position
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:  # a 20 Hz executive sending north at 0.5 m/s
+            pub.put(m.FleetSetpoints.for_one(d, vx=0.0, vy=0.5, vz=0.0, source_stamp=time.time()))
+            time.sleep(0.05)
+        moved = fleet[0].model.position - start
+        assert moved[1] > 0.4 and abs(moved[0]) < 0.1, moved
+        last = telemetry[-1]
+        assert abs(wrap_deg(last.yaw_deg - 0.0)) <= 2.0, last.yaw_deg  # facing east
+        assert last.velocity.y > 0.3 and abs(last.velocity.x) < 0.1, last.velocity
+        sub.close()
 
 
 def test_watchdog_hovers_then_lands_when_setpoints_stop(rig):

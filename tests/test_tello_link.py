@@ -28,6 +28,7 @@ from drivers.tello.sdk import (
     reply_fits,
 )
 from drivers.tello.sticks import to_stick, velocity_to_rc
+from groundstation.algorithms.heading import wrap_deg
 from groundstation.errors import CommandRejected, CommandTimeout, ConfigError, LinkError
 from sim_backend.fake_tello import FakeTelloFleet
 from sim_backend.tello_model import Phase, TelloModel, TelloModelParams
@@ -106,7 +107,7 @@ def test_happy_path_connect_takeoff_rc_land_three_drones() -> None:
             assert sign * moved[k][axis] > 0.3
             assert np.all(np.abs(moved[k][others]) < 0.05)
         s1 = link.wait_for_state("d1", 1.0, newer_than=link.state("d1").received_at)
-        assert s1.velocity_world_mps[1] < -0.3  # reported velocity, world frame
+        assert s1.velocity_world_mps()[1] < -0.3  # reported velocity, world frame
         assert link.land_all() == {i: None for i in ids}
         for f in fleet:
             assert not f.model.flying and f.model.position[2] == 0.0
@@ -436,13 +437,32 @@ def test_to_stick_and_reply_fits() -> None:
 
 
 def test_state_yaw_in_the_world_frame_of_the_telemetry() -> None:
-    """Tello yaw: clockwise from the power-on heading (taken as +y); DroneTelemetry's: counter-
+    """Tello yaw: clockwise from the power-on heading (by default +y); DroneTelemetry's: counter-
     clockwise from +x. A drone facing +y, east, west and south."""
     sdk = b"pitch:0;roll:0;yaw:%d;vgx:0;vgy:0;vgz:0;templ:60;temph:62;tof:10;h:0;bat:90;"
     tail = b"baro:1.5;time:0;agx:0.00;agy:0.00;agz:-1000.00;\r\n"
     for tello_yaw, world in ((0, 90.0), (90, 0.0), (-90, -180.0), (180, -90.0)):
         st_ = parse_state_packet(sdk % tello_yaw + tail, 0.0)
-        assert st_ is not None and st_.yaw_world_deg == world, (tello_yaw, st_)
+        assert st_ is not None and st_.yaw_world_deg() == world, (tello_yaw, st_)
+
+
+@pytest.mark.parametrize("power_on_yaw", [0.0, 90.0, -135.0, 180.0])
+def test_a_tello_powered_on_facing_anywhere_reads_in_the_world_frame(power_on_yaw) -> None:
+    """The fake's state packet counts yaw and velocity from its power-on heading; given that
+    heading, the parsed state gives the true world velocity and heading, and the heading is
+    found again from the true one (as the driver measures it against the mocap)."""
+    model = TelloModel(power_on_yaw_deg=power_on_yaw)
+    truth_v = np.array([0.8, -0.5, 0.2])
+    model.set_ground_truth(velocity=truth_v, yaw_deg=power_on_yaw + 30.0)  # turned since
+    st_ = parse_state_packet(format_state_packet(model.state_fields()), 0.0)
+    assert st_ is not None
+    power_on_world = 90.0 - power_on_yaw  # counter-clockwise from +x
+    heading_world = 90.0 - model.yaw_deg
+    assert np.allclose(st_.velocity_world_mps(power_on_world), truth_v, atol=0.051)  # dm/s
+    assert abs(wrap_deg(st_.yaw_world_deg(power_on_world) - heading_world)) <= 0.5
+    assert abs(wrap_deg(st_.power_on_heading_deg(heading_world) - power_on_world)) <= 0.5
+    if power_on_yaw != 0.0:  # taken to face +y, it would read rotated
+        assert not np.allclose(st_.velocity_world_mps(), truth_v, atol=0.2)
 
 
 def test_parse_state_packet_valid_and_invalid() -> None:

@@ -460,16 +460,26 @@ class TelloFleetLink:
         return t
 
     def send_velocity(
-        self, drone_id: str, vx: float, vy: float, vz: float, yaw_rate_dps: float = 0.0
+        self,
+        drone_id: str,
+        vx: float,
+        vy: float,
+        vz: float,
+        yaw_rate_dps: float = 0.0,
+        heading_deg: float | None = None,
     ) -> float:
         """World velocity (m/s) and yaw rate (deg/s, counter-clockwise) as rc; see velocity_to_rc.
 
-        The world->body rotation uses the drone's reported yaw (if `rotate_by_reported_yaw` and
-        a state packet exists), else yaw 0. Returns the time the datagram left.
+        The world->body rotation uses `heading_deg` (the drone's world heading, deg
+        counter-clockwise from +x) if given; else its reported yaw (if `rotate_by_reported_yaw`
+        and a state packet exists) as if it was powered on facing +y; else yaw 0. Returns the
+        time the datagram left.
         """
         d = self._drone(drone_id)
         yaw = 0.0
-        if self.rotate_by_reported_yaw:
+        if heading_deg is not None:
+            yaw = 90.0 - heading_deg  # the Tello's convention: clockwise from +y
+        elif self.rotate_by_reported_yaw:
             with d.cond:
                 if d.state is not None:
                     yaw = d.state.yaw_deg

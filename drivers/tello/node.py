@@ -51,11 +51,12 @@ from drivers.tello.guardian import GuardianReport, GuardianTimes, HeartbeatSende
 from drivers.tello.intake import SetpointGate
 from drivers.tello.link import TelloFleetLink
 from drivers.tello.resync import PHASE_FRESH_S, guardian_incident, resync_action
-from drivers.tello.sdk import on_the_ground
+from drivers.tello.sdk import TelloState, on_the_ground
 from drivers.tello.video_ports import video_streams
 from drivers.tello.watchdog import SetpointWatchdog
 from groundstation import bus, keys
 from groundstation import messages as m
+from groundstation.algorithms.heading import heading_of_quaternion, wrap_deg
 from groundstation.errors import GroundStationError, LinkError
 from groundstation.process import add_bus_arguments, bus_config, claim_alive, stop_on_signals
 from groundstation.scenario import Scenario, load_scenario
@@ -69,6 +70,8 @@ LATENCY_WINDOW = 400
 STOP_LAND_TIMEOUT_S = 8.0  # asked to stop: wait this long for flying drones to land
 ENVELOPE_LOG_S = 5.0  # at most one envelope log line per drone this often
 ADOPT_WAIT_S = 0.5  # at start: wait this long for the drones' state (10 Hz) to find the airborne
+ALIGN_MAX_AGE_S = 0.15  # the Tello yaw and the mocap heading it is aligned with: at most this old
+ALIGN_LOG_DEG = 5.0  # a drone powered on further than this from +y is logged once
 RECENT_TAKEOVER_S = 15.0  # a guardian takeover older than this at start is over (Tello auto-land)
 
 
@@ -94,6 +97,11 @@ class _DroneRuntime:
     envelope: DroneEnvelope | None = None
     pose: tuple[float, float, float] | None = None  # newest unoccluded mocap position, world m
     pose_at: float | None = None  # monotonic receipt time
+    heading_deg: float | None = None  # that pose's heading (world, ccw from +x); None: untracked
+    # The world heading the Tello was powered on at, which its yaw and velocities count from:
+    # measured against the mocap heading (`aligned`), else taken to be +y.
+    power_on_deg: float = 90.0
+    aligned: bool = False
     counts: collections.Counter = field(default_factory=collections.Counter)
     logged_counts: collections.Counter = field(default_factory=collections.Counter)
     logged_at: float = float("-inf")
@@ -236,13 +244,16 @@ class TelloDriverNode:
         """The range adapter's frame: the newest unoccluded mocap pose of each of our drones."""
         now = time.monotonic()
         seen = [
-            (self.drones[d], p.position)
+            (self.drones[d], p.position, p.orientation)
             for p in frame.poses
             if not p.occluded and (d := self._body_of.get(p.body)) is not None
         ]
         with self.lock:
-            for rt, pos in seen:
+            for rt, pos, q in seen:
                 rt.pose, rt.pose_at = (pos.x, pos.y, pos.z), now
+                rt.heading_deg = (
+                    None if q is None else math.degrees(heading_of_quaternion(q.w, q.x, q.y, q.z))
+                )
 
     def _on_command(self, cmd: m.DroneCommand) -> m.CommandAck:
         if cmd.drone not in self.drones:
@@ -376,7 +387,8 @@ class TelloDriverNode:
                 decision = None
                 if action == "follow" and sp is not None:
                     with self.lock:
-                        pose, pose_at = rt.pose, rt.pose_at
+                        pose, pose_at, heading = rt.pose, rt.pose_at, rt.heading_deg
+                        power_on = rt.power_on_deg
                         decision = rt.envelope.command(
                             now,
                             (sp.vx, sp.vy, sp.vz),
@@ -400,7 +412,10 @@ class TelloDriverNode:
                         )
                 else:
                     vx, vy, vz = decision.velocity
-                    self.link.send_velocity(drone, vx, vy, vz, sp.yaw_rate_dps)
+                    if heading is None:  # mocap without orientation: the Tello's yaw, aligned
+                        st = self.link.state(drone)
+                        heading = None if st is None else st.yaw_world_deg(power_on)
+                    self.link.send_velocity(drone, vx, vy, vz, sp.yaw_rate_dps, heading_deg=heading)
                     left = time.time()
                     with self.lock:
                         rt.failsafe = ""
@@ -439,6 +454,7 @@ class TelloDriverNode:
             self._update_token(rt, link_state != "lost")
             if st is None:
                 continue
+            self._align_heading(now, rt, st)
             with self.lock:
                 lat = np.percentile(rt.latency_ms, [50, 99]) if rt.latency_ms else None
                 new, hops = rt.new_latency_ms, rt.new_hops
@@ -447,14 +463,15 @@ class TelloDriverNode:
                 sp_age = None if rt.setpoint_at is None else max(0.0, now - rt.setpoint_at)
                 failsafe = rt.failsafe
                 counts = m.SetpointCounters(**rt.counts)
+                power_on = rt.power_on_deg
             self._log_envelope(now, rt)
-            vx, vy, vz = st.velocity_world_mps
+            vx, vy, vz = st.velocity_world_mps(power_on)
             self._telemetry[drone].put(
                 m.DroneTelemetry(
                     drone=drone,
                     velocity=m.Vec3(x=vx, y=vy, z=vz),
                     height_m=st.height_m,
-                    yaw_deg=st.yaw_world_deg,
+                    yaw_deg=st.yaw_world_deg(power_on),
                     battery_pct=round(min(max(st.battery_pct, 0), 100)),
                     temp_low_c=st.temp_low_c,
                     temp_high_c=st.temp_high_c,
@@ -478,6 +495,32 @@ class TelloDriverNode:
                     guardian=self.heartbeat.status if self.heartbeat is not None else "none",
                     setpoints=counts,
                 )
+            )
+
+    def _align_heading(self, now: float, rt: _DroneRuntime, st: TelloState) -> None:
+        """Measure the heading the Tello was powered on at from its yaw and the mocap heading,
+        when both are fresh and it is not turning (then they were taken at nearly one instant)."""
+        with self.lock:
+            heading, pose_at, sp = rt.heading_deg, rt.pose_at, rt.setpoint
+            if (
+                heading is None
+                or pose_at is None
+                or now - pose_at > ALIGN_MAX_AGE_S
+                or st.age_s(now) > ALIGN_MAX_AGE_S
+                or (sp is not None and sp.yaw_rate_dps != 0.0)
+            ):
+                return
+            power_on = st.power_on_heading_deg(heading)
+            moved = abs(wrap_deg(power_on - rt.power_on_deg))
+            first = not rt.aligned
+            rt.power_on_deg, rt.aligned = power_on, True
+        if first and moved > ALIGN_LOG_DEG:
+            log.warning(
+                "%s: powered on facing %.0f deg (mocap), not +y: its yaw and velocity are "
+                "turned by %.0f deg",
+                rt.drone,
+                power_on,
+                wrap_deg(power_on - 90.0),
             )
 
     def _log_envelope(self, now: float, rt: _DroneRuntime) -> None:

@@ -139,9 +139,10 @@ def parse_state_fields(data: bytes) -> dict[str, int | float | str] | None:
 class TelloState:
     """One validated state packet in SI units.
 
-    Velocities are in the drone's power-on frame, NED-like (vgx forward, vgy right, vgz down);
-    `velocity_world_mps` maps them to the world frame assuming the drone was powered on facing
-    world +y. Accelerations: body (forward, right, down) specific force, m/s^2 (~(0, 0, -9.8)
+    Yaw and velocities count from the drone's power-on heading: velocities are in its power-on
+    frame, NED-like (vgx forward, vgy right, vgz down). `velocity_world_mps` and
+    `yaw_world_deg` map them to the world frame given that heading (default: world +y).
+    Accelerations: body (forward, right, down) specific force, m/s^2 (~(0, 0, -9.8)
     at rest).
     """
 
@@ -200,15 +201,23 @@ class TelloState:
         """Seconds since this packet arrived (now on the link clock)."""
         return now - self.received_at
 
-    @property
-    def velocity_world_mps(self) -> tuple[float, float, float]:
-        """(east, north, up) m/s, assuming the power-on heading was world +y."""
-        return (self.vgy_mps, self.vgx_mps, -self.vgz_mps)
+    def velocity_world_mps(self, power_on_deg: float = 90.0) -> tuple[float, float, float]:
+        """(east, north, up) m/s for a drone powered on at world heading `power_on_deg` (deg,
+        counter-clockwise from +x; 90: facing +y)."""
+        h = math.radians(power_on_deg)
+        c, s = math.cos(h), math.sin(h)  # forward (c, s), right (s, -c)
+        fwd, right = self.vgx_mps, self.vgy_mps
+        return (fwd * c + right * s, fwd * s - right * c, -self.vgz_mps)
 
-    @property
-    def yaw_world_deg(self) -> float:
-        """World yaw (deg, counter-clockwise from +x), assuming the power-on heading was +y."""
-        return wrap_deg(90.0 - self.yaw_deg)
+    def yaw_world_deg(self, power_on_deg: float = 90.0) -> float:
+        """World yaw (deg, counter-clockwise from +x) for a drone powered on at world heading
+        `power_on_deg` (90: facing +y)."""
+        return wrap_deg(power_on_deg - self.yaw_deg)
+
+    def power_on_heading_deg(self, world_yaw_deg: float) -> float:
+        """The world heading (deg, counter-clockwise from +x) this drone was powered on at, if
+        its world yaw now (e.g. the mocap's) is `world_yaw_deg`: the inverse of yaw_world_deg."""
+        return wrap_deg(world_yaw_deg + self.yaw_deg)
 
     @property
     def temp_c(self) -> float:

@@ -533,8 +533,8 @@ class ExecutiveCore:
                     and abs(wrap_deg(tm.yaw_deg - seen)) > sf.preflight_max_heading_error_deg
                 ):
                     failed.append(
-                        f"{d} yaw {tm.yaw_deg:.0f} deg, mocap {seen:.0f}: power it on facing +y "
-                        "(or fix the mocap body's x axis)"
+                        f"{d} yaw {tm.yaw_deg:.0f} deg, mocap {seen:.0f}: the driver has not "
+                        "aligned it with the mocap heading (does it get this body's pose?)"
                     )
             recent = [t for t in self.scan_times[d] if now - t <= 1.0]
             if not fresh[i] or len(recent) < sf.preflight_min_mocap_hz:
