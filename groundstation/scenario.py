@@ -228,6 +228,9 @@ class SafetySpec(_Strict):
     # the mocap's and reports yaw in the world frame. More than this between the reported yaw and
     # the mocap's heading is a no-go (the driver could not align it: it would fly rotated).
     preflight_max_heading_error_deg: Annotated[float, msgspec.Meta(ge=0, le=180)] = 15.0
+    # In flight: a drone whose mocap track and own reported velocity point further apart than
+    # this for 1 s is landed (a rigid body whose x axis is not its forward turns both; 180: off).
+    max_track_angle_deg: Annotated[float, msgspec.Meta(ge=10, le=180)] = 45.0
 
 
 class Scenario(_Strict, kw_only=True):

@@ -37,6 +37,8 @@ battery          set the battery to ``value`` % in [0, 100]
 garbage_state    send ``value`` (default 1, 1..100) malformed state datagrams, kinds cycled
 mocap_dropout    omit the body (a drone's, or a *target's* if ``drone`` names a target; all
                  bodies if None) from MocapFrames for ``value`` s (0 cancels, <= 3600)
+mocap_heading    the drone's rigid body reported turned ``value`` deg (counter-clockwise, in
+                 [-180, 180]) from its forward, as a body whose x axis was defined wrong
 clear            undo every fault of the drone(s) (and every mocap dropout if drone is None)
 ===============  =====================================================================
 
@@ -164,6 +166,7 @@ class SimWorld:
         )
         self.drone_ids = [d.id for d in scenario.drones]
         self.drone_bodies = [d.body_name for d in scenario.drones]
+        self._mocap_yaw_offset = {b: 0.0 for b in self.drone_bodies}  # fault: Tello yaw's sense
         self.target_ids = [t.id for t in scenario.targets]
         self.target_bodies = [t.body_name for t in scenario.targets]
         starts = [(float(d.position[0]), float(d.position[1]), 0.0) for d in scenario.drones]
@@ -307,7 +310,7 @@ class SimWorld:
                 continue
             with fake.locked():
                 p = fake.model.position
-                yaw = fake.model.yaw_deg
+                yaw = fake.model.yaw_deg + self._mocap_yaw_offset[body]
             out.append(m.BodyState(name=body, position=_vec(p), orientation=_yaw_quaternion(yaw)))
         for body, xy in zip(self.target_bodies, self.targets.xy, strict=True):
             if body in hidden:
@@ -370,6 +373,8 @@ class SimWorld:
             return bad("jitter value must be in [0, 10] s")
         if action == "battery" and not 0.0 <= value <= 100.0:  # type: ignore[operator]
             return bad("battery value must be in [0, 100] %")
+        if action == "mocap_heading" and (value is None or not -180.0 <= value <= 180.0):
+            return bad("mocap_heading needs a value in [-180, 180] deg")
         count = 1
         if action == "garbage_state":
             if value is not None and (value != int(value) or not 1 <= value <= 100):
@@ -392,6 +397,8 @@ class SimWorld:
             elif action == "battery":
                 with fake.locked():
                     fake.model.set_battery(float(value))  # type: ignore[arg-type]
+            elif action == "mocap_heading":
+                self._mocap_yaw_offset[self._drone_body[name]] = -float(value)  # type: ignore[arg-type]
             elif action == "garbage_state":
                 for _ in range(count):
                     kind = GARBAGE_KINDS[self._garbage_k % len(GARBAGE_KINDS)]
@@ -403,6 +410,7 @@ class SimWorld:
                 fake.reply_error = False
                 fake.loss = 0.0
                 fake.jitter_s = 0.0
+                self._mocap_yaw_offset[self._drone_body[name]] = 0.0
                 with self._dropout_lock:
                     self._dropout_until.pop(self._drone_body[name], None)
         if action == "clear" and req.drone is None:

@@ -133,6 +133,31 @@ def test_low_battery_drone_lands_and_is_replaced(tmp_path):
         assert victim not in pair and spare in pair
 
 
+def test_a_rigid_body_turned_90_deg_is_landed_and_replaced(tmp_path):
+    """A mocap body whose x axis is not the drone's forward: the driver aligns the Tello's yaw
+    with it and flies every command turned by that angle; in flight its mocap track and its own
+    velocity point apart, and the executive lands it and hands its target to the spare."""
+    with DemoRun(tmp_path, scenario="paper-experiment-spare", duration_s=60, base_octet=210) as run:
+        encircling_for(run, 5.0)
+        _, victim = paired_drone(run)
+        spare = spare_drone(run)
+        run.fault("mocap_heading", drone=victim, value=90.0)
+        landed = run.wait_for(lambda r: r.sim_drone(victim).phase in ("landing", "grounded"), 10.0)
+        assert landed is not None, run.output[-2000:]
+
+        def re_paired(r: DemoRun) -> bool:  # every target a pair again, the victim in none
+            pairs = r.state.assignment.values()
+            return all(len(p) == 2 for p in pairs) and not any(victim in p for p in pairs)
+
+        handed = run.wait_for(re_paired, 5.0)
+        assert handed is not None, (run.state.assignment, run.output[-2000:])
+        with run.lock:
+            used = {d for p in run.state.assignment.values() for d in p}
+            warnings = list(run.state.warnings)
+        assert spare in used
+        assert any(f"{victim}: its mocap track and its own velocity point" in w for w in warnings)
+
+
 def test_garbage_on_every_topic_at_1khz_keeps_the_loop_rate(tmp_path):
     with DemoRun(tmp_path, duration_s=45, base_octet=111) as run:
         encircling_for(run, 5.0)

@@ -92,6 +92,12 @@ targets = [{ id = "t", position = [0.5, 1.0] }]
         ("[controller]\nrho_m = nan\n", "controller.rho_m"),
         ("[controller]\neps_cap = inf\n", "controller.eps_cap"),
         ('[estimator]\nmode = "ekf"\n', "estimator.mode"),
+        (
+            "[simulation]\npower_on_heading_deg = [0.0, 90.0, 45.0]\n",
+            "simulation.power_on_heading_deg",
+        ),
+        ("[simulation]\npower_on_heading_deg = [400.0]\n", "simulation.power_on_heading_deg[0]"),
+        ("[safety]\nmax_track_angle_deg = 5.0\n", "safety.max_track_angle_deg"),
     ],
 )
 def test_bad_fields_are_named(extra, field):

@@ -25,6 +25,7 @@ import zenoh
 
 from groundstation import bus, keys
 from groundstation import messages as m
+from groundstation.algorithms.heading import heading_of_quaternion, wrap_deg
 from groundstation.messages import FaultRequest
 from groundstation.scenario import load_scenario, parse_scenario
 from sim_backend.backend import SimWorld, fault_key, request_fault, wait_for_fault_server
@@ -111,6 +112,20 @@ def test_world_starts_on_the_ground_and_applies_faults() -> None:
         assert not w.apply_fault(FaultRequest(action="loss", drone="tello1")).ok
         assert not w.apply_fault(FaultRequest(action="mute", drone="nobody")).ok
         assert not w.apply_fault(FaultRequest(action="garbage_state", value=2.5)).ok
+
+        # A rigid body defined turned: its mocap heading, not the drone, turns; clear undoes it.
+        def mocap_heading(body: str) -> float:
+            q = next(b.orientation for b in w.mocap_bodies() if b.name == body)
+            return math.degrees(heading_of_quaternion(q.w, q.x, q.y, q.z))
+
+        before = mocap_heading("tello2")
+        assert w.apply_fault(FaultRequest(action="mocap_heading", drone="tello2", value=90.0)).ok
+        assert wrap_deg(mocap_heading("tello2") - before) == pytest.approx(90.0)
+        assert w.fleet[1].model.yaw_deg == pytest.approx(90.0 - before)  # the drone did not turn
+        assert not w.apply_fault(FaultRequest(action="mocap_heading", drone="tello2")).ok
+        assert not w.apply_fault(FaultRequest(action="mocap_heading", value=270.0)).ok
+        assert w.apply_fault(FaultRequest(action="clear", drone="tello2")).ok
+        assert mocap_heading("tello2") == pytest.approx(before)
 
         # Mocap dropout of one target, then of everything, in simulated time.
         assert w.apply_fault(FaultRequest(action="mocap_dropout", drone="ugv1", value=0.5)).ok

@@ -1,4 +1,6 @@
-"""Estimator health: is each target's filter consistent with what it measures? Pure, no clock.
+"""Health of the estimates and of the drones' own sensing. Pure, no clock.
+
+Estimator: is each target's filter consistent with what it measures?
 
 A consistent Kalman filter's normalised innovation squared (NIS, `TargetEstimator.nis`) is
 chi-square with as many degrees of freedom as rows. Over a sliding window the pooled NIS / dof
@@ -7,6 +9,12 @@ that stays above the band for longer than `alarm_after_s` raises an alarm: the i
 larger than the filter believes, the estimate is diverging (or over-confident), and the operator
 sees it before the drones chase it. Below the band the filter is only conservative: reported
 (the value and the band), not alarmed.
+
+Drones: does each one move where its own velocity says (`TrackMonitor`)? The driver turns the
+Tello's velocity into the world frame, and world setpoints into sticks, by the mocap heading; a
+rigid body whose x axis is not the drone's forward turns both by the same angle, which no
+check on the ground can see. In flight it shows: the mocap track and the Tello's reported
+velocity point apart by that angle (so does a Tello whose own velocity estimate has failed).
 """
 
 from __future__ import annotations
@@ -87,3 +95,77 @@ class NisMonitor:
             outside = 0.0 if since is None else now - since
             out.append(TargetHealth(value, band, outside, outside > self.alarm_after_s))
         return out
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    max_angle_deg: float = 45.0  # track and reported velocity further apart than this ...
+    alarm_after_s: float = 1.0  # ... for this long: alarm
+    window_s: float = 0.5  # the track's velocity: displacement over this long
+    min_speed_mps: float = 0.25  # slower (track or velocity): no angle, the timer restarts
+
+
+class TrackMonitor:
+    """Per drone, the angle between its mocap track and its reported velocity; feed it each
+    tick's (now, xy (N, 2) m, reported velocity (N, 2) m/s, flying (N,)), NaN where unknown."""
+
+    def __init__(self, n_drones: int, params: TrackParams | None = None) -> None:
+        self.params = params or TrackParams()
+        self._track: list[collections.deque] = [collections.deque() for _ in range(n_drones)]
+        self._apart_since: list[float | None] = [None] * n_drones
+        self.histogram = np.zeros(181, dtype=np.int64)  # every angle measured, 1 deg bins
+
+    def update(
+        self, now: float, xy: np.ndarray, velocity: np.ndarray, flying: np.ndarray
+    ) -> list[tuple[float | None, bool]]:
+        """Per drone: (angle in deg or None, alarm)."""
+        p = self.params
+        out: list[tuple[float | None, bool]] = []
+        xy_rows, v_rows = np.asarray(xy).tolist(), np.asarray(velocity).tolist()
+        rows = zip(self._track, xy_rows, v_rows, flying, strict=True)
+        for i, (track, (x, y), (vx, vy), up) in enumerate(rows):
+            if not (up and math.isfinite(x + y + vx + vy)):
+                track.clear()
+                self._apart_since[i] = None
+                out.append((None, False))
+                continue
+            track.append((now, x, y, vx, vy))
+            while len(track) > 1 and now - track[1][0] >= p.window_s:
+                track.popleft()  # keep one sample at least window_s old
+            angle = self._angle(track)
+            if angle is None or angle <= p.max_angle_deg:
+                self._apart_since[i] = None
+            elif self._apart_since[i] is None:
+                self._apart_since[i] = now
+            since = self._apart_since[i]
+            if angle is not None:
+                self.histogram[min(round(angle), 180)] += 1
+            out.append((angle, since is not None and now - since >= p.alarm_after_s))
+        return out
+
+    def _angle(self, track: collections.deque) -> float | None:
+        p = self.params
+        t0, x0, y0, _, _ = track[0]
+        t1, x1, y1, _, _ = track[-1]
+        span = t1 - t0
+        if span < 0.8 * p.window_s:
+            return None
+        tx, ty = (x1 - x0) / span, (y1 - y0) / span
+        vx = sum(s[3] for s in track) / len(track)
+        vy = sum(s[4] for s in track) / len(track)
+        if math.hypot(tx, ty) < p.min_speed_mps or math.hypot(vx, vy) < p.min_speed_mps:
+            return None
+        return abs(math.degrees(math.atan2(tx * vy - ty * vx, tx * vx + ty * vy)))
+
+    def figures(self) -> dict[str, float | int | None]:
+        """The angles measured so far: how many, p50, p95 and max (deg, to 1 deg)."""
+        n = int(self.histogram.sum())
+        if n == 0:
+            return {"samples": 0, "p50": None, "p95": None, "max": None}
+        cum = np.cumsum(self.histogram)
+        return {
+            "samples": n,
+            "p50": float(np.searchsorted(cum, 0.5 * n)),
+            "p95": float(np.searchsorted(cum, 0.95 * n)),
+            "max": float(np.flatnonzero(self.histogram)[-1]),
+        }

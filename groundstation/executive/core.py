@@ -37,6 +37,7 @@ from groundstation.algorithms.heading import (
     heading_of_quaternion,
     wrap_deg,
 )
+from groundstation.algorithms.health import TrackMonitor, TrackParams
 from groundstation.clearance import Clearance
 from groundstation.executive.failsafes import check_drones, still_down
 from groundstation.executive.metrics import RunRecord
@@ -143,6 +144,10 @@ class ExecutiveCore:
         self.cbaa_rounds = 0
         self.pos = np.full((self.n, 3), np.nan)
         self.grounded: dict[str, str] = {}  # drone -> why the executive took it out
+        self.track = TrackMonitor(
+            self.n, TrackParams(max_angle_deg=mission.safety.max_track_angle_deg)
+        )
+        self._tracks_due: np.ndarray | None = None  # flying, if this tick checks the tracks
         self.last_resend: dict[str, float] = {}
         self.preflight_failures: list[str] = []
         self.preflight_done = False
@@ -431,6 +436,9 @@ class ExecutiveCore:
                     f"{self.target_ids[j]}: estimator diverging (NIS/dof {h.nis_per_dof:.2f} "
                     f"above its 95 % band {h.band[0]:.2f}-{h.band[1]:.2f} for {h.outside_s:.0f} s)"
                 )
+        if self._tracks_due is not None:
+            self._check_tracks(now, self._tracks_due)  # a take-out's land goes with the next tick
+            self._tracks_due = None
         assert out.flying is not None
         out.state = self._state(now, out.flying)
         out.consumed = self._consumed(now, out.wall)
@@ -579,6 +587,24 @@ class ExecutiveCore:
             self._warn(text)
         for d, why in verdict.take_out:
             self._take_out(now, d, why)
+        if self.safety.max_track_angle_deg < 180:
+            self._tracks_due = flying  # in `account`: it never shapes this tick's setpoints
+
+    def _check_tracks(self, now: float, flying: np.ndarray) -> None:
+        """A drone that moves far off where its own velocity says is taken out (TrackMonitor)."""
+        vel = np.full((self.n, 2), np.nan)
+        for i, d in enumerate(self.drone_ids):
+            item = self.inputs.telemetry.get(d)
+            if item is not None and d not in self.grounded:
+                vel[i] = (item[1].velocity.x, item[1].velocity.y)
+        for i, (angle, alarm) in enumerate(self.track.update(now, self.pos[:, :2], vel, flying)):
+            if alarm and angle is not None:
+                self._take_out(
+                    now,
+                    self.drone_ids[i],
+                    f"its mocap track and its own velocity point {angle:.0f} deg apart (the "
+                    "rigid body's x axis not the drone's forward?)",
+                )
 
     # ---- encirclement ------------------------------------------------------------------------
     def _encircle(self, now, dt, frame, fresh, flying, stamp, wall) -> np.ndarray:
@@ -762,6 +788,7 @@ class ExecutiveCore:
             "final_phase": self.phase,
             "preflight_failures": list(self.preflight_failures),
             "taken_out": dict(self.grounded),
+            "track_angle_deg": self.track.figures(),
             "incidents": [
                 {"drone": d, **msgspec.structs.asdict(inc)} for d, inc in self.incidents.values()
             ],

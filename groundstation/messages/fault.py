@@ -18,6 +18,7 @@ FaultAction = Literal[
     "battery",
     "garbage_state",
     "mocap_dropout",
+    "mocap_heading",
     "clear",
 ]
 """What a fault does; ``sim_backend/backend.py`` documents each action and its ``value``."""
