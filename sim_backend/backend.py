@@ -145,6 +145,9 @@ class SimWorld:
     fault switches (:meth:`apply_fault` may be called from any thread).
 
     Time is explicit: :meth:`advance_to` steps physics to simulated time `t` (s since start).
+    The targets answer to nothing the world receives, so :meth:`advance_targets_to` may step
+    them ahead (the real-time loop does, while it waits for the next event); `advance_to` then
+    steps only the drones, on the same sub-steps, so the numbers are the same either way.
     """
 
     def __init__(
@@ -199,6 +202,8 @@ class SimWorld:
         self.rng = np.random.default_rng(seed)
         self.t = 0.0
         """Simulated time, s since start."""
+        self.targets_t = 0.0
+        """The targets' simulated time (>= t: stepped ahead)."""
         self.steps = 0
         self._dropout_lock = threading.Lock()
         self._dropout_until: dict[str, float] = {}  # body -> simulated time
@@ -290,12 +295,24 @@ class SimWorld:
         h = remaining / n
         for _ in range(n):
             self.fleet.step(h)
-            self.targets.accel_variance = self._base_accel_variance * self.scenario.dt_s / h
-            self.targets.step(h, self.rng)
             self.steps += 1
+        self.advance_targets_to(t, max_step_s)  # the same sub-steps, unless already there
         self.t = t
         with self._scene_lock:
             self._target_xy = self.targets.xy.copy()
+
+    def advance_targets_to(self, t: float, max_step_s: float = 0.05) -> None:
+        """Step the targets alone from their time to `t` (no-op if not later): ahead of the
+        world's, or up to it."""
+        remaining = t - self.targets_t
+        if remaining < 1e-9:
+            return
+        n = max(1, math.ceil(remaining / max_step_s - 1e-9))
+        h = remaining / n
+        for _ in range(n):
+            self.targets.accel_variance = self._base_accel_variance * self.scenario.dt_s / h
+            self.targets.step(h, self.rng)
+        self.targets_t = t
 
     # ---- sampling ----------------------------------------------------------------------------
     def mocap_bodies(self) -> list[m.BodyState]:
@@ -525,6 +542,7 @@ class SimBackend:
             t_next = min(
                 k_phys * self.physics_period, k_mocap * self.mocap_period, self._t_truth(k_truth)
             )
+            world.advance_targets_to(t_next)  # while waiting: not after the sample instant
             wait = t0 + t_next - time.monotonic()
             if wait > 0 and stop.wait(wait):
                 break
