@@ -71,7 +71,7 @@ STOP_LAND_TIMEOUT_S = 8.0  # asked to stop: wait this long for flying drones to 
 ENVELOPE_LOG_S = 5.0  # at most one envelope log line per drone this often
 ADOPT_WAIT_S = 0.5  # at start: wait this long for the drones' state (10 Hz) to find the airborne
 ALIGN_MAX_AGE_S = 0.15  # the Tello yaw and the mocap heading it is aligned with: at most this old
-ALIGN_LOG_DEG = 5.0  # a drone powered on further than this from +y is logged once
+ALIGN_LOG_DEG = 5.0  # power-on heading off +y, or moved since last logged, by more: logged
 RECENT_TAKEOVER_S = 15.0  # a guardian takeover older than this at start is over (Tello auto-land)
 
 
@@ -102,6 +102,7 @@ class _DroneRuntime:
     # measured against the mocap heading (`aligned`), else taken to be +y.
     power_on_deg: float = 90.0
     aligned: bool = False
+    aligned_logged_deg: float = 90.0  # the power-on heading last logged
     counts: collections.Counter = field(default_factory=collections.Counter)
     logged_counts: collections.Counter = field(default_factory=collections.Counter)
     logged_at: float = float("-inf")
@@ -511,16 +512,27 @@ class TelloDriverNode:
             ):
                 return
             power_on = st.power_on_heading_deg(heading)
-            moved = abs(wrap_deg(power_on - rt.power_on_deg))
+            logged = rt.aligned_logged_deg
             first = not rt.aligned
             rt.power_on_deg, rt.aligned = power_on, True
-        if first and moved > ALIGN_LOG_DEG:
+            news = abs(wrap_deg(power_on - logged)) > ALIGN_LOG_DEG
+            if news:
+                rt.aligned_logged_deg = power_on
+        if first and news:
             log.warning(
                 "%s: powered on facing %.0f deg (mocap), not +y: its yaw and velocity are "
                 "turned by %.0f deg",
                 rt.drone,
                 power_on,
                 wrap_deg(power_on - 90.0),
+            )
+        elif news:
+            log.warning(
+                "%s: its yaw's zero moved %.0f deg (now %.0f deg): Tello yaw drift or a jump, "
+                "or its mocap body changed",
+                rt.drone,
+                wrap_deg(power_on - logged),
+                power_on,
             )
 
     def _log_envelope(self, now: float, rt: _DroneRuntime) -> None:
