@@ -147,7 +147,8 @@ class SimWorld:
     Time is explicit: :meth:`advance_to` steps physics to simulated time `t` (s since start).
     The targets answer to nothing the world receives, so :meth:`advance_targets_to` may step
     them ahead (the real-time loop does, while it waits for the next event); `advance_to` then
-    steps only the drones, on the same sub-steps, so the numbers are the same either way.
+    steps only the drones, on the same sub-steps, so the numbers are the same either way
+    (except after a stall the loop skips: the targets then take two runs of sub-steps).
     """
 
     def __init__(

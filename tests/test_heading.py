@@ -1,4 +1,5 @@
-"""Facing the target (camera ranging): the yaw-rate law and the heading of a mocap quaternion."""
+"""Headings: the yaw-rate law that faces the target (camera ranging), the heading of a mocap
+quaternion, and the circular median the driver aligns a Tello's yaw by."""
 
 from __future__ import annotations
 
@@ -6,7 +7,11 @@ import math
 
 import numpy as np
 
-from groundstation.algorithms.heading import face_target_yaw_rate, heading_of_quaternion
+from groundstation.algorithms.heading import (
+    circular_median_deg,
+    face_target_yaw_rate,
+    heading_of_quaternion,
+)
 from sim_backend.backend import _yaw_quaternion
 
 
@@ -36,3 +41,12 @@ def test_the_law_turns_toward_the_target_and_follows_an_orbit() -> None:
     # a NaN target (no estimate yet) asks for nothing
     nan = face_target_yaw_rate(zero, np.array([0.0]), np.full((1, 2), np.nan), zero, zero)
     assert nan[0] == 0.0
+
+
+def test_the_circular_median_ignores_flipped_solves_and_wraps() -> None:
+    # two of five estimates from a body solved 180 deg turned: the alignment does not move
+    assert circular_median_deg([30.0, 31.0, -150.0, 29.0, -149.0]) in (29.0, 30.0, 31.0)
+    # around the +-180 seam the median is the middle value, not a mean near 0
+    assert circular_median_deg([179.0, -179.0, 178.0]) == 179.0
+    # three of five moved for good (the body was changed): it follows
+    assert circular_median_deg([30.0, 120.0, 121.0, 31.0, 119.0]) in (119.0, 120.0, 121.0)

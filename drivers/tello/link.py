@@ -23,7 +23,8 @@ What djitellopy gives and what this link does instead (its set-up: :mod:`djitell
   (:mod:`sticks`).
 
 Units and frames: world frame x east, y north, z up (m, m/s); yaw as the Tello reports it
-(deg, clockwise positive, 0 = power-on heading, assumed to be world +y). Angular rates given to
+(deg, clockwise positive, 0 = power-on heading; `send_velocity` turns by a world heading its
+caller measured, else takes that heading to be world +y). Angular rates given to
 `send_velocity` are world-frame, counter-clockwise positive (deg/s). Timeouts are real time
 (`time.monotonic`); the injected `clock` stamps state packets and rc and drives keepalive.
 """

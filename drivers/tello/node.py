@@ -56,7 +56,7 @@ from drivers.tello.video_ports import video_streams
 from drivers.tello.watchdog import SetpointWatchdog
 from groundstation import bus, keys
 from groundstation import messages as m
-from groundstation.algorithms.heading import heading_of_quaternion, wrap_deg
+from groundstation.algorithms.heading import circular_median_deg, heading_of_quaternion, wrap_deg
 from groundstation.errors import GroundStationError, LinkError
 from groundstation.process import add_bus_arguments, bus_config, claim_alive, stop_on_signals
 from groundstation.scenario import Scenario, load_scenario
@@ -70,7 +70,8 @@ LATENCY_WINDOW = 400
 STOP_LAND_TIMEOUT_S = 8.0  # asked to stop: wait this long for flying drones to land
 ENVELOPE_LOG_S = 5.0  # at most one envelope log line per drone this often
 ADOPT_WAIT_S = 0.5  # at start: wait this long for the drones' state (10 Hz) to find the airborne
-ALIGN_MAX_AGE_S = 0.15  # the Tello yaw and the mocap heading it is aligned with: at most this old
+ALIGN_SKEW_S = 0.02  # the mocap heading a Tello yaw is aligned with: this close to its packet
+ALIGN_MEDIAN_OF = 5  # the power-on heading: the circular median of this many estimates
 ALIGN_LOG_DEG = 5.0  # power-on heading off +y, or moved since last logged, by more: logged
 RECENT_TAKEOVER_S = 15.0  # a guardian takeover older than this at start is over (Tello auto-land)
 
@@ -97,12 +98,18 @@ class _DroneRuntime:
     envelope: DroneEnvelope | None = None
     pose: tuple[float, float, float] | None = None  # newest unoccluded mocap position, world m
     pose_at: float | None = None  # monotonic receipt time
-    heading_deg: float | None = None  # that pose's heading (world, ccw from +x); None: untracked
+    # Recent mocap headings (monotonic receipt time, deg ccw from +x) of tracked orientations.
+    headings: collections.deque = field(default_factory=lambda: collections.deque(maxlen=32))
     # The world heading the Tello was powered on at, which its yaw and velocities count from:
-    # measured against the mocap heading (`aligned`), else taken to be +y.
+    # measured against the mocap heading (`aligned`; the circular median of the last few
+    # estimates), else taken to be +y.
     power_on_deg: float = 90.0
     aligned: bool = False
     aligned_logged_deg: float = 90.0  # the power-on heading last logged
+    power_on_estimates: collections.deque = field(
+        default_factory=lambda: collections.deque(maxlen=ALIGN_MEDIAN_OF)
+    )
+    last_state: tuple[float, float] | None = None  # (received_at, yaw) of the last state seen
     counts: collections.Counter = field(default_factory=collections.Counter)
     logged_counts: collections.Counter = field(default_factory=collections.Counter)
     logged_at: float = float("-inf")
@@ -252,9 +259,10 @@ class TelloDriverNode:
         with self.lock:
             for rt, pos, q in seen:
                 rt.pose, rt.pose_at = (pos.x, pos.y, pos.z), now
-                rt.heading_deg = (
-                    None if q is None else math.degrees(heading_of_quaternion(q.w, q.x, q.y, q.z))
-                )
+                norm2 = 0.0 if q is None else q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z
+                if 0.8 <= norm2 <= 1.2:  # a rotation (not a zero or scaled quaternion)
+                    h = math.degrees(heading_of_quaternion(q.w, q.x, q.y, q.z))
+                    rt.headings.append((now, h))
 
     def _on_command(self, cmd: m.DroneCommand) -> m.CommandAck:
         if cmd.drone not in self.drones:
@@ -388,7 +396,7 @@ class TelloDriverNode:
                 decision = None
                 if action == "follow" and sp is not None:
                     with self.lock:
-                        pose, pose_at, heading = rt.pose, rt.pose_at, rt.heading_deg
+                        pose, pose_at = rt.pose, rt.pose_at
                         power_on = rt.power_on_deg
                         decision = rt.envelope.command(
                             now,
@@ -413,9 +421,10 @@ class TelloDriverNode:
                         )
                 else:
                     vx, vy, vz = decision.velocity
-                    if heading is None:  # mocap without orientation: the Tello's yaw, aligned
-                        st = self.link.state(drone)
-                        heading = None if st is None else st.yaw_world_deg(power_on)
+                    # Turned by the Tello's own yaw, aligned with the mocap's heading: smooth,
+                    # and deaf to a mocap solve that flips between alignments.
+                    st = self.link.state(drone)
+                    heading = None if st is None else st.yaw_world_deg(power_on)
                     self.link.send_velocity(drone, vx, vy, vz, sp.yaw_rate_dps, heading_deg=heading)
                     left = time.time()
                     with self.lock:
@@ -455,7 +464,7 @@ class TelloDriverNode:
             self._update_token(rt, link_state != "lost")
             if st is None:
                 continue
-            self._align_heading(now, rt, st)
+            self._align_heading(rt, st)
             with self.lock:
                 lat = np.percentile(rt.latency_ms, [50, 99]) if rt.latency_ms else None
                 new, hops = rt.new_latency_ms, rt.new_hops
@@ -498,20 +507,22 @@ class TelloDriverNode:
                 )
             )
 
-    def _align_heading(self, now: float, rt: _DroneRuntime, st: TelloState) -> None:
-        """Measure the heading the Tello was powered on at from its yaw and the mocap heading,
-        when both are fresh and it is not turning (then they were taken at nearly one instant)."""
+    def _align_heading(self, rt: _DroneRuntime, st: TelloState) -> None:
+        """Measure the heading the Tello was powered on at: its yaw against the mocap heading
+        taken within ALIGN_SKEW_S of its state packet, while its yaw holds still (two packets
+        in a row within 1 deg: not turning, so the two instants agree); the circular median of
+        the last ALIGN_MEDIAN_OF estimates, so one flipped solve moves nothing."""
         with self.lock:
-            heading, pose_at, sp = rt.heading_deg, rt.pose_at, rt.setpoint
-            if (
-                heading is None
-                or pose_at is None
-                or now - pose_at > ALIGN_MAX_AGE_S
-                or st.age_s(now) > ALIGN_MAX_AGE_S
-                or (sp is not None and sp.yaw_rate_dps != 0.0)
-            ):
+            prev, rt.last_state = rt.last_state, (st.received_at, st.yaw_deg)
+            if prev is None or prev[0] == st.received_at:
+                return  # the first packet, or one already used
+            if st.received_at - prev[0] > 0.3 or abs(wrap_deg(st.yaw_deg - prev[1])) > 1.0:
+                return  # a gap, or turning
+            near = min(rt.headings, key=lambda th: abs(th[0] - st.received_at), default=None)
+            if near is None or abs(near[0] - st.received_at) > ALIGN_SKEW_S:
                 return
-            power_on = st.power_on_heading_deg(heading)
+            rt.power_on_estimates.append(st.power_on_heading_deg(near[1]))
+            power_on = circular_median_deg(list(rt.power_on_estimates))
             logged = rt.aligned_logged_deg
             first = not rt.aligned
             rt.power_on_deg, rt.aligned = power_on, True

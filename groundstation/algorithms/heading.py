@@ -1,4 +1,5 @@
-"""Turning each drone to face its target, for camera ranging (the AS control law leaves yaw free).
+"""Headings: angle helpers, and turning each drone to face its target for camera ranging (the AS
+control law leaves yaw free).
 
 Pure numpy, no clocks. Headings are ENU: radians counter-clockwise from +x (east); yaw rates in
 deg/s, counter-clockwise positive (the VelocitySetpoint's convention).
@@ -17,6 +18,12 @@ def wrap_deg(a: float) -> float:
 def heading_of_quaternion(w: float, x: float, y: float, z: float) -> float:
     """ENU heading (rad) of a body's forward (+x) axis, from its world <- body quaternion."""
     return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+
+
+def circular_median_deg(values: list[float]) -> float:
+    """The value with the least total wrapped distance to the others (deg): one outlier (a
+    flipped solve, a stale sample) among several moves it not at all."""
+    return min(values, key=lambda a: sum(abs(wrap_deg(b - a)) for b in values))
 
 
 def face_target_yaw_rate(

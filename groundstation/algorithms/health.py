@@ -148,7 +148,7 @@ class TrackMonitor:
         t0, x0, y0, _, _ = track[0]
         t1, x1, y1, _, _ = track[-1]
         span = t1 - t0
-        if span < 0.8 * p.window_s:
+        if not 0.8 * p.window_s <= span <= 2.0 * p.window_s:  # too short, or across a stall
             return None
         tx, ty = (x1 - x0) / span, (y1 - y0) / span
         vx = sum(s[3] for s in track) / len(track)

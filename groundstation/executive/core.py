@@ -44,6 +44,7 @@ from groundstation.executive.metrics import RunRecord
 from groundstation.pipeline import build_pipeline
 from groundstation.scenario import Scenario
 
+TRACK_TELEMETRY_MAX_AGE_S = 0.3  # older reported velocities are not compared with the track
 BEFORE_TAKEOFF = ("idle", "connect", "preflight")  # frames then keep headings for preflight
 RESEND_S = 1.0  # failsafe land / emergency re-sent this often until acknowledged
 GUARDIAN_DOWN = ("gone", "stuck")  # the driver's last resort is not there
@@ -592,10 +593,15 @@ class ExecutiveCore:
 
     def _check_tracks(self, now: float, flying: np.ndarray) -> None:
         """A drone that moves far off where its own velocity says is taken out (TrackMonitor)."""
-        vel = np.full((self.n, 2), np.nan)
+        vel = np.full((self.n, 2), np.nan)  # its own velocity: fresh, from a live link only
         for i, d in enumerate(self.drone_ids):
             item = self.inputs.telemetry.get(d)
-            if item is not None and d not in self.grounded:
+            if (
+                item is not None
+                and d not in self.grounded
+                and now - item[0] <= TRACK_TELEMETRY_MAX_AGE_S
+                and item[1].link_state == "ok"
+            ):
                 vel[i] = (item[1].velocity.x, item[1].velocity.y)
         for i, (angle, alarm) in enumerate(self.track.update(now, self.pos[:, :2], vel, flying)):
             if alarm and angle is not None:
