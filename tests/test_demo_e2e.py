@@ -8,14 +8,9 @@ range adapter and the executive on a loopback Zenoh bus. Checked in the sim back
 import json
 import subprocess
 import sys
-import threading
 
 import pytest
-
-from groundstation import bus, keys
-from groundstation import messages as m
-from groundstation.launcher import free_port
-from tests.helpers.demo_harness import wait_for_identity
+from helpers.demo_harness import DemoRun
 
 DURATION_S = 60
 POWER_ON_HEADINGS = [0, -135, 45]  # deg from +x, tello1..3; tello4 the default +y (90)
@@ -24,62 +19,16 @@ POWER_ON_HEADINGS = [0, -135, 45]  # deg from +x, tello1..3; tello4 the default 
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("demo")
-    hub = free_port()
-    report = tmp / "report.json"
-    phases: dict[str, set[str]] = {}
-    lock = threading.Lock()
-
-    def on_truth(t: m.SimTruth) -> None:
-        with lock:
-            for d in t.drones:
-                phases.setdefault(d.drone, set()).add(d.phase)
-
-    argv = [
-        sys.executable,
-        "-m",
-        "groundstation.cli",
-        "demo",
-        "--headless",
-        "--scenario",
-        "paper-experiment",
-        "--duration",
-        str(DURATION_S),
-        "--report",
-        str(report),
-        "--hub-port",
-        str(hub),
-        "--base-octet",
-        "31",
-        "--log-dir",
-        str(tmp / "logs"),
-        "--record",
-        str(tmp / "run.mcap"),
-    ]
-    argv += ["--credentials-dir", str(tmp / "credentials")]
     # As in a lab, the Tellos were powered on facing every way: the driver aligns each one's
     # yaw with its mocap heading, or the mission flies rotated (and the AS bound fails).
-    argv += ["--set", f"simulation.power_on_heading_deg={POWER_ON_HEADINGS}"]
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    # Join the demo's bus as a viewer (the launcher writes that identity), to watch the world.
-    viewer = wait_for_identity(tmp / "credentials" / "viewer.env", proc)
-    cfg = bus.BusConfig.client([f"tcp/127.0.0.1:{hub}"], user=viewer.user, password=viewer.password)
-    with bus.open_session(cfg) as session:
-        sub = bus.subscribe(session, keys.sim_truth("gs"), m.SimTruth, on_truth)
-        try:
-            out, _ = proc.communicate(timeout=DURATION_S + 150)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-            sub.close()
-    with lock:
-        seen = {d: set(p) for d, p in phases.items()}
-    return (
-        proc.returncode,
-        out,
-        json.loads(report.read_text()) if report.exists() else None,
-        seen,
-        tmp,
-    )
+    overrides = (f"simulation.power_on_heading_deg={POWER_ON_HEADINGS}",)
+    with DemoRun(tmp, duration_s=DURATION_S, base_octet=31, overrides=overrides) as run:
+        report = run.finish()
+    seen: dict[str, set[str]] = {}  # every phase the sim's truth showed each drone in
+    for _, truth in run.truth_log:
+        for d in truth.drones:
+            seen.setdefault(d.drone, set()).add(d.phase)
+    return run.proc.returncode, run.output, report, seen, tmp
 
 
 def test_demo_exits_cleanly_with_a_report(demo_run):
@@ -131,8 +80,6 @@ def test_steady_state_as_error_and_loop_figures(demo_run):
 
 
 def test_ctrl_c_lands_every_drone_then_stops_every_process(tmp_path):
-    from helpers.demo_harness import DemoRun
-
     with DemoRun(tmp_path, duration_s=120, base_octet=121) as run:
         assert run.wait_for(lambda r: r.phase() == "encircle", 40.0) is not None, run.output
         assert run.wait_for(lambda r: all(d.phase == "flying" for d in r.truth.drones), 10)

@@ -36,7 +36,7 @@ import cv2
 import jsonschema
 import numpy as np
 import pytest
-from helpers.demo_harness import OutputLines, wait_for_identity
+from helpers.demo_harness import OutputLines, demo_argv, wait_for_identity
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
@@ -88,30 +88,15 @@ def run(tmp_path_factory):
     demo = rec = None
     try:
         demo = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "groundstation.cli",
-                "demo",
-                "--headless",
-                "--video",
-                "--scenario",
-                SCENARIO,
-                "--duration",
-                str(DURATION_S),
-                "--report",
-                str(report),
-                "--hub-port",
-                str(hub),
-                "--base-octet",
-                str(BASE_OCTET),
-                "--log-dir",
-                str(tmp / "logs"),
-                "--record",
-                str(recording),
-                "--credentials-dir",
-                str(creds),
-            ],
+            demo_argv(
+                tmp,
+                scenario=SCENARIO,
+                duration_s=DURATION_S,
+                hub=hub,
+                base_octet=BASE_OCTET,
+                record=recording,
+                extra=("--headless", "--video"),
+            ),
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,

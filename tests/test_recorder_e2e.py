@@ -23,7 +23,7 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pytest
-from helpers.demo_harness import OutputLines, wait_for_identity
+from helpers.demo_harness import OutputLines, demo_argv, wait_for_identity
 from mcap.reader import make_reader
 
 from groundstation import bus, keys
@@ -60,29 +60,15 @@ def run(tmp_path_factory):
         # The demo's hub authenticates: start it first, then watch with the viewer identity it
         # writes for other tools, and run the standalone recorder as its `recorder` identity.
         demo = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "groundstation.cli",
-                "demo",
-                "--headless",
-                "--scenario",
-                SCENARIO,
-                "--duration",
-                str(DURATION_S),
-                "--report",
-                str(report),
-                "--hub-port",
-                str(hub),
-                "--base-octet",
-                str(BASE_OCTET),
-                "--log-dir",
-                str(tmp / "logs"),
-                "--record",
-                str(killed_file),
-                "--credentials-dir",
-                str(creds),
-            ],
+            demo_argv(
+                tmp,
+                scenario=SCENARIO,
+                duration_s=DURATION_S,
+                hub=hub,
+                base_octet=BASE_OCTET,
+                record=killed_file,
+                extra=("--headless",),
+            ),
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,

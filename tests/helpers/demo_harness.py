@@ -18,7 +18,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from groundstation import bus, keys
@@ -71,6 +71,43 @@ class OutputLines:
             return "\n".join(t for _, t in self.lines)
 
 
+def demo_argv(
+    tmp: Path,
+    *,
+    scenario: str,
+    duration_s: float,
+    hub: int,
+    base_octet: int,
+    record: Path,
+    extra: Sequence[str] = ("--headless",),
+) -> list[str]:
+    """`groundstation demo` with its report, logs and bus identities under `tmp` (report.json,
+    logs/, credentials/), recording to `record`, on 127.0.0.1:`hub`; `extra` flags first."""
+    return [
+        sys.executable,
+        "-m",
+        "groundstation.cli",
+        "demo",
+        *extra,
+        "--scenario",
+        scenario,
+        "--duration",
+        str(duration_s),
+        "--report",
+        str(tmp / "report.json"),
+        "--hub-port",
+        str(hub),
+        "--base-octet",
+        str(base_octet),
+        "--log-dir",
+        str(tmp / "logs"),
+        "--credentials-dir",
+        str(tmp / "credentials"),
+        "--record",
+        str(record),
+    ]
+
+
 class DemoRun:
     def __init__(
         self,
@@ -98,30 +135,15 @@ class DemoRun:
         self.fleet = fleet
         self.duration_s = duration_s
         self.ui_port = ui_port
-        self.argv = [
-            sys.executable,
-            "-m",
-            "groundstation.cli",
-            "demo",
-            *(["--headless"] if headless else ["--ui-port", str(ui_port)]),
-            *extra,
-            "--scenario",
-            scenario,
-            "--duration",
-            str(duration_s),
-            "--report",
-            str(self.report_path),
-            "--hub-port",
-            str(self.hub),
-            "--base-octet",
-            str(base_octet),
-            "--log-dir",
-            str(self.log_dir),
-            "--credentials-dir",
-            str(self.credentials_dir),
-            "--record",
-            str(tmp / "run.mcap"),
-        ]
+        self.argv = demo_argv(
+            tmp,
+            scenario=scenario,
+            duration_s=duration_s,
+            hub=self.hub,
+            base_octet=base_octet,
+            record=tmp / "run.mcap",
+            extra=(*(["--headless"] if headless else ["--ui-port", str(ui_port)]), *extra),
+        )
         for item in overrides:
             self.argv += ["--set", item]
         self.lock = threading.Lock()
