@@ -140,6 +140,12 @@ def _vec(v: Sequence[float] | np.ndarray) -> m.Vec3:
     return m.Vec3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
 
 
+def _sub_steps(span: float, max_step_s: float) -> list[float]:
+    """`span` split into equal steps of at most `max_step_s` (s): drones and targets both."""
+    n = max(1, math.ceil(span / max_step_s - 1e-9))
+    return [span / n] * n
+
+
 class SimWorld:
     """Fake Tello fleet + targets + obstacles on one simulated clock. Not thread-safe except the
     fault switches (:meth:`apply_fault` may be called from any thread).
@@ -289,12 +295,9 @@ class SimWorld:
         diffusion per second: their per-step acceleration variance is
         ``accel_variance * dt_s / h`` for a step of h seconds.
         """
-        remaining = t - self.t
-        if remaining < 1e-9:
+        if t - self.t < 1e-9:
             return
-        n = max(1, math.ceil(remaining / max_step_s - 1e-9))
-        h = remaining / n
-        for _ in range(n):
+        for h in _sub_steps(t - self.t, max_step_s):
             self.fleet.step(h)
             self.steps += 1
         self.advance_targets_to(t, max_step_s)  # the same sub-steps, unless already there
@@ -305,12 +308,9 @@ class SimWorld:
     def advance_targets_to(self, t: float, max_step_s: float = 0.05) -> None:
         """Step the targets alone from their time to `t` (no-op if not later): ahead of the
         world's, or up to it."""
-        remaining = t - self.targets_t
-        if remaining < 1e-9:
+        if t - self.targets_t < 1e-9:
             return
-        n = max(1, math.ceil(remaining / max_step_s - 1e-9))
-        h = remaining / n
-        for _ in range(n):
+        for h in _sub_steps(t - self.targets_t, max_step_s):
             self.targets.accel_variance = self._base_accel_variance * self.scenario.dt_s / h
             self.targets.step(h, self.rng)
         self.targets_t = t

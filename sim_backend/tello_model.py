@@ -80,6 +80,12 @@ def _clamp(x: float, limit: float) -> float:
     return min(max(x, -limit), limit)
 
 
+def _axes(yaw_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """World forward and right unit vectors of a heading (Tello yaw: clockwise from +y)."""
+    sin, cos = math.sin(math.radians(yaw_deg)), math.cos(math.radians(yaw_deg))
+    return np.array([sin, cos, 0.0]), np.array([cos, -sin, 0.0])
+
+
 class TelloModel:
     """One Tello in the world frame. Not thread-safe: callers serialise access."""
 
@@ -130,11 +136,6 @@ class TelloModel:
     def yaw_deg(self) -> float:
         """Ground-truth heading (deg, clockwise from world +y)."""
         return self._yaw
-
-    @property
-    def power_on_yaw_deg(self) -> float:
-        """The heading it was powered on at (deg, clockwise from world +y): its yaw's zero."""
-        return self._yaw0
 
     @property
     def reported_yaw_deg(self) -> float:
@@ -311,10 +312,7 @@ class TelloModel:
 
     # ---- dynamics ------------------------------------------------------------------------------
     def _body_axes(self) -> tuple[np.ndarray, np.ndarray]:
-        psi = math.radians(self._yaw)
-        fwd = np.array([math.sin(psi), math.cos(psi), 0.0])
-        right = np.array([math.cos(psi), -math.sin(psi), 0.0])
-        return fwd, right
+        return _axes(self._yaw)
 
     def _rc_velocity(self) -> tuple[np.ndarray, float]:
         # Scalars, not np.clip and 3-vectors: the sim steps every drone at 100 Hz, and this ran
@@ -420,9 +418,8 @@ class TelloModel:
     def state_fields(self) -> dict[str, int | float | str]:
         """The SDK 2.0 state packet fields, in SDK order and units (see module docstring)."""
         fwd, right = self._body_axes()
-        psi0 = math.radians(self._yaw0)  # the power-on frame's forward and right axes
-        v_fwd0 = float(self._v[0]) * math.sin(psi0) + float(self._v[1]) * math.cos(psi0)
-        v_right0 = float(self._v[0]) * math.cos(psi0) - float(self._v[1]) * math.sin(psi0)
+        fwd0, right0 = _axes(self._yaw0)  # the power-on frame's
+        v_fwd0, v_right0 = float(self._v @ fwd0), float(self._v @ right0)
         f = self._a + np.array([0.0, 0.0, G])  # specific force, world
         f_fwd, f_right, f_up = float(f @ fwd), float(f @ right), float(f[2])
         pitch = -math.degrees(math.atan2(f_fwd, f_up)) if self.flying else 0.0

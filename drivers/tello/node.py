@@ -101,10 +101,9 @@ class _DroneRuntime:
     # Recent mocap headings (monotonic receipt time, deg ccw from +x) of tracked orientations.
     headings: collections.deque = field(default_factory=lambda: collections.deque(maxlen=32))
     # The world heading the Tello was powered on at, which its yaw and velocities count from:
-    # measured against the mocap heading (`aligned`; the circular median of the last few
-    # estimates), else taken to be +y.
+    # measured against the mocap heading (the circular median of the last few estimates),
+    # else taken to be +y.
     power_on_deg: float = 90.0
-    aligned: bool = False
     aligned_logged_deg: float = 90.0  # the power-on heading last logged
     power_on_estimates: collections.deque = field(
         default_factory=lambda: collections.deque(maxlen=ALIGN_MEDIAN_OF)
@@ -521,11 +520,10 @@ class TelloDriverNode:
             near = min(rt.headings, key=lambda th: abs(th[0] - st.received_at), default=None)
             if near is None or abs(near[0] - st.received_at) > ALIGN_SKEW_S:
                 return
+            first = not rt.power_on_estimates
             rt.power_on_estimates.append(st.power_on_heading_deg(near[1]))
-            power_on = circular_median_deg(list(rt.power_on_estimates))
+            power_on = rt.power_on_deg = circular_median_deg(list(rt.power_on_estimates))
             logged = rt.aligned_logged_deg
-            first = not rt.aligned
-            rt.power_on_deg, rt.aligned = power_on, True
             news = abs(wrap_deg(power_on - logged)) > ALIGN_LOG_DEG
             if news:
                 rt.aligned_logged_deg = power_on

@@ -11,10 +11,11 @@ sees it before the drones chase it. Below the band the filter is only conservati
 (the value and the band), not alarmed.
 
 Drones: does each one move where its own velocity says (`TrackMonitor`)? The driver turns the
-Tello's velocity into the world frame, and world setpoints into sticks, by the mocap heading; a
-rigid body whose x axis is not the drone's forward turns both by the same angle, which no
-check on the ground can see. In flight it shows: the mocap track and the Tello's reported
-velocity point apart by that angle (so does a Tello whose own velocity estimate has failed).
+Tello's velocity into the world frame, and world setpoints into sticks, by the Tello's yaw
+aligned with the mocap heading; a rigid body whose x axis is not the drone's forward turns both
+by the same angle, which no check on the ground can see. In flight it shows: the mocap track
+and the Tello's reported velocity point apart by that angle (so does a Tello whose own velocity
+estimate has failed).
 """
 
 from __future__ import annotations
