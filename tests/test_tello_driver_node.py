@@ -42,9 +42,10 @@ def rig():
 
 
 @contextlib.contextmanager
-def driver_rig(power_on_yaws_deg=None):
+def driver_rig(power_on_yaws_deg=None, heading_offsets_deg=None):
     """Two fake Tellos (powered on at these Tello yaws, clockwise from +y), their mocap poses
-    on the bus, and a driver node for them."""
+    on the bus (headings turned by `heading_offsets_deg`, a list the test may change), and a
+    driver node for them."""
     mission = load_scenario("paper-experiment")
     state_port = free_port(2)  # SOCK_DGRAM
     hub = free_port()
@@ -62,7 +63,9 @@ def driver_rig(power_on_yaws_deg=None):
         phys = threading.Thread(target=fleet.run, args=(stop,), daemon=True)
         phys.start()
         mocap = threading.Thread(
-            target=publish_poses, args=(session, fleet, list(addresses), stop), daemon=True
+            target=publish_poses,
+            args=(session, fleet, list(addresses), stop, heading_offsets_deg),
+            daemon=True,
         )
         mocap.start()
         node = TelloDriverNode(
@@ -84,9 +87,11 @@ def driver_rig(power_on_yaws_deg=None):
             phys.join(2)
 
 
-def publish_poses(session, fleet, drones, stop, rate_hz=50.0):
+def publish_poses(session, fleet, drones, stop, offsets_deg=None, rate_hz=50.0):
     """The range adapter: each fake Tello's true pose in a SensingFrame (the driver's envelope
-    needs a fresh position to follow setpoints; it aligns the Tello's yaw with the heading)."""
+    needs a fresh position to follow setpoints; it aligns the Tello's yaw with the heading),
+    its mocap heading turned by offsets_deg[i] (clockwise, as a Tello yaw; default none)."""
+    offsets_deg = offsets_deg if offsets_deg is not None else [0.0] * len(drones)
     pub = bus.Publisher(session, keys.sensing(FLEET), m.SensingFrame, src="mocap")
     k = 0
     while not stop.wait(1.0 / rate_hz):
@@ -95,7 +100,7 @@ def publish_poses(session, fleet, drones, stop, rate_hz=50.0):
         for i, d in enumerate(drones):
             with fleet[i].locked():
                 x, y, z = (float(v) for v in fleet[i].model.position)
-                q = _yaw_quaternion(fleet[i].model.yaw_deg)
+                q = _yaw_quaternion(fleet[i].model.yaw_deg + offsets_deg[i])
             poses.append(m.SensedPose(body=d, position=m.Vec3(x=x, y=y, z=z), orientation=q))
         pub.put(m.SensingFrame(frame=k, source_stamp=now, poses=poses))
         k += 1
@@ -157,6 +162,41 @@ def test_a_tello_powered_on_facing_east_flies_north_when_told_north():
         assert abs(wrap_deg(last.yaw_deg - 0.0)) <= 2.0, last.yaw_deg  # facing east
         assert last.velocity.y > 0.3 and abs(last.velocity.x) < 0.1, last.velocity
         sub.close()
+
+
+def test_a_turning_tello_is_aligned_again_when_its_yaw_zero_moves():
+    """Camera ranging keeps the drones turning. While one turns at 45 deg/s, its yaw and the
+    mocap heading stop agreeing by 20 deg (Tello yaw drift, or a jump): the driver measures
+    the new power-on heading without waiting for the drone to hold still."""
+    offsets = [0.0, 0.0]
+    with driver_rig(heading_offsets_deg=offsets) as (fleet, session, node, drones):
+        d, rt = drones[0], node.drones[drones[0]]
+        assert command(session, d, "connect").ok and command(session, d, "takeoff").ok
+        pub = bus.Publisher(session, keys.setpoints(FLEET), m.FleetSetpoints, src="test")
+
+        def power_on() -> float:
+            with node.lock:
+                return rt.power_on_deg
+
+        def turn_until(pred, timeout_s: float) -> bool:
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                if pred():
+                    return True
+                sp = m.FleetSetpoints.for_one(
+                    d, vx=0.0, vy=0.0, vz=0.0, yaw_rate_dps=45.0, source_stamp=time.time()
+                )
+                pub.put(sp)
+                time.sleep(0.05)
+            return pred()
+
+        turn_until(lambda: False, 1.0)  # turning at full rate by now
+        assert abs(wrap_deg(power_on() - 90.0)) <= 2.0, power_on()  # powered on facing +y
+        yaw0, t0 = fleet[0].model.yaw_deg, time.monotonic()
+        offsets[0] = -20.0  # the mocap heading (ccw) now reads 20 deg more than the Tello's
+        assert turn_until(lambda: abs(wrap_deg(power_on() - 110.0)) <= 2.0, 3.0), power_on()
+        rate = abs(wrap_deg(fleet[0].model.yaw_deg - yaw0)) / (time.monotonic() - t0)
+        assert rate > 30.0, rate  # it kept turning: it did not stop to be aligned
 
 
 def test_watchdog_hovers_then_lands_when_setpoints_stop(rig):

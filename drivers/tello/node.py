@@ -71,6 +71,7 @@ STOP_LAND_TIMEOUT_S = 8.0  # asked to stop: wait this long for flying drones to 
 ENVELOPE_LOG_S = 5.0  # at most one envelope log line per drone this often
 ADOPT_WAIT_S = 0.5  # at start: wait this long for the drones' state (10 Hz) to find the airborne
 ALIGN_SKEW_S = 0.02  # the mocap heading a Tello yaw is aligned with: this close to its packet
+ALIGN_MAX_RATE_DPS = 90.0  # turning faster than this between two packets: not aligned
 ALIGN_MEDIAN_OF = 5  # the power-on heading: the circular median of this many estimates
 ALIGN_LOG_DEG = 5.0  # power-on heading off +y, or moved since last logged, by more: logged
 RECENT_TAKEOVER_S = 15.0  # a guardian takeover older than this at start is over (Tello auto-land)
@@ -508,20 +509,26 @@ class TelloDriverNode:
 
     def _align_heading(self, rt: _DroneRuntime, st: TelloState) -> None:
         """Measure the heading the Tello was powered on at: its yaw against the mocap heading
-        taken within ALIGN_SKEW_S of its state packet, while its yaw holds still (two packets
-        in a row within 1 deg: not turning, so the two instants agree); the circular median of
-        the last ALIGN_MEDIAN_OF estimates, so one flipped solve moves nothing."""
+        taken within ALIGN_SKEW_S of its state packet, the yaw carried to the heading's instant
+        at the rate it turns between this packet and the last (so a drone that keeps turning,
+        as camera ranging's do, is aligned too; not across a gap or above ALIGN_MAX_RATE_DPS);
+        the circular median of the last ALIGN_MEDIAN_OF estimates, so one flipped solve moves
+        nothing."""
         with self.lock:
             prev, rt.last_state = rt.last_state, (st.received_at, st.yaw_deg)
             if prev is None or prev[0] == st.received_at:
                 return  # the first packet, or one already used
-            if st.received_at - prev[0] > 0.3 or abs(wrap_deg(st.yaw_deg - prev[1])) > 1.0:
-                return  # a gap, or turning
+            span = st.received_at - prev[0]
+            rate_dps = wrap_deg(st.yaw_deg - prev[1]) / span
+            if span > 0.3 or abs(rate_dps) > ALIGN_MAX_RATE_DPS:
+                return  # a gap, or turning too fast for the two instants to be matched
             near = min(rt.headings, key=lambda th: abs(th[0] - st.received_at), default=None)
             if near is None or abs(near[0] - st.received_at) > ALIGN_SKEW_S:
                 return
             first = not rt.power_on_estimates
-            rt.power_on_estimates.append(st.power_on_heading_deg(near[1]))
+            # Tello yaw counts clockwise: at the heading's instant it reads rate * skew more.
+            skew_deg = rate_dps * (near[0] - st.received_at)
+            rt.power_on_estimates.append(wrap_deg(st.power_on_heading_deg(near[1]) + skew_deg))
             power_on = rt.power_on_deg = circular_median_deg(list(rt.power_on_estimates))
             logged = rt.aligned_logged_deg
             news = abs(wrap_deg(power_on - logged)) > ALIGN_LOG_DEG
