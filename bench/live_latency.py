@@ -440,11 +440,11 @@ def main() -> None:
         f"router, {FLOOR_BYTES // 1000} kB at {FLOOR_HZ:g} Hz): p50 {p50:.3f} ms, p99 "
         f"{p99:.3f} ms; the demo's path has 3 such hops (source, bus_in, bus_out)"
     )
-    p50, p99 = path_floor()
+    path50, path99 = path_floor()
     print(
         f"path floor (the demo's 3 bus hops with no work on them: sim -> adapter -> executive "
         f"-> driver processes, their identities, keys and message sizes, {FLOOR_HZ:g} Hz): "
-        f"p50 {p50:.3f} ms, p99 {p99:.3f} ms"
+        f"p50 {path50:.3f} ms, p99 {path99:.3f} ms"
     )
     print(head)
     for case in (Case.parse(c) for c in args.cases.split(",")):
@@ -462,6 +462,11 @@ def main() -> None:
                 f"{r['case']:>10} {r['load']:>5.2f} {r['loop_hz']:>8.2f} {r['period_p99']:>8.1f} "
                 f"{r['p50']:>8.2f} {r['p99']:>8.2f} {r['floor_p50']:>8.3f} "
                 f"{r['floor_p99']:>8.3f} {ratio:>6.1f} {r['samples']:>8}  {hops}",
+                flush=True,
+            )
+            print(
+                f"{'':>10} above the path floor: p50 +{r['p50'] - path50:.2f} ms (the work and "
+                f"its contention), p99 {r['p99'] / path99:.1f} x the path floor's",
                 flush=True,
             )
             cpu = ", ".join(f"{k.rsplit('.', 1)[-1]} {v:.0f}%" for k, v in sorted(r["cpu"].items()))
