@@ -403,12 +403,15 @@ def one_run(case: Case, duration: float, first_octet: int) -> dict:
     }
 
 
-def verdict(run: dict) -> str:
-    """Issue 10's targets (stated for 20 Tellos, 30 Hz executive, 100 Hz mocap)."""
+def verdict(run: dict, path_p99: float) -> str:
+    """Issue 10's targets (stated for 20 Tellos, 30 Hz executive, 100 Hz mocap), and the p99
+    target beside the path floor's own p99 (the bus path with no work on it)."""
+    target99 = 10 * run["floor_p99"]
     checks = [
         f"rate {'ok' if run['loop_hz'] >= 29.5 else 'MISSED'}",
         f"p50 {'ok' if run['p50'] <= 3.0 else 'MISSED'}",
-        f"p99 {'ok' if run['p99'] <= 10 * run['floor_p99'] else 'MISSED'}",
+        f"p99 {'ok' if run['p99'] <= target99 else 'MISSED'} (target {target99:.2f} ms; the "
+        f"path floor's own p99 {path_p99:.2f} ms)",
     ]
     return "targets: " + ", ".join(checks)
 
@@ -475,7 +478,7 @@ def main() -> None:
         if len(runs) > 1:
             print(f"{'':>10} quietest run: load {quiet['load']:.2f}")
         if (case.drones, case.rate_hz, case.mocap_hz) == (20, 30.0, 100.0):
-            print(f"{'':>10} quietest run {verdict(quiet)}")
+            print(f"{'':>10} quietest run {verdict(quiet, path99)}")
 
 
 if __name__ == "__main__":
